@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from apps.cmd_model import add_sampling_options, generator_config
+
 log = logging.getLogger("walknet.cli")
 
 
@@ -23,8 +25,7 @@ def _common(p) -> None:
                         "$WALKNET_DATA/bandai or ../shared/data/bandai)")
     p.add_argument("--labels", type=Path, default=None,
                    help="labelling table JSON (default: the shipped walknet/data/labels.json)")
-    p.add_argument("--n-gibbs", type=int, default=None,
-                   help="sampled Gibbs iterations per frame (default: GeneratorConfig's)")
+    add_sampling_options(p)
     p.add_argument("--seconds", type=float, default=None,
                    help="length of each generated walk (default 20)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -62,18 +63,15 @@ def _setup(args):
 
     from apps.cli import UserError
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
-    from walknet.generator import GeneratorConfig
 
     torch.set_num_threads(1)
     path = args.checkpoint or default_checkpoint_path()
     if not path.exists():
         raise UserError(f"no checkpoint at {path}" + (
             "" if args.checkpoint else " (the shipped one is missing; pass --checkpoint)"))
-    if args.n_gibbs is not None and args.n_gibbs < 0:
-        raise UserError(f"--n-gibbs must be >= 0, got {args.n_gibbs}")
     if args.seconds is not None and not args.seconds > 0:
         raise UserError(f"--seconds must be positive, got {args.seconds}")
-    gcfg = None if args.n_gibbs is None else GeneratorConfig(n_gibbs=args.n_gibbs)
+    gcfg = generator_config(args)
     return path, Checkpoint.load(path), gcfg
 
 

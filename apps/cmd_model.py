@@ -83,8 +83,7 @@ def register(subparsers) -> None:
     g.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     g.add_argument("--clamp", action="store_true",
                    help="clamp out-of-range descriptor values instead of refusing them")
-    g.add_argument("--n-gibbs", type=int, default=None,
-                   help="sampled Gibbs iterations per frame (default: GeneratorConfig's)")
+    add_sampling_options(g)
     g.add_argument("--out", type=Path, required=True, help="BVH file to write")
     g.add_argument("--json", type=Path, default=None,
                    help="also write the root path (per-frame time, x, z, yaw) as JSON")
@@ -144,6 +143,25 @@ def run_train(args) -> int:
 # --- generate ---------------------------------------------------------------------------------
 
 
+def add_sampling_options(parser) -> None:
+    """The GeneratorConfig options that ``generate`` and ``eval`` share."""
+    parser.add_argument("--n-gibbs", type=int, default=None,
+                        help="sampled Gibbs iterations per frame (default: GeneratorConfig's)")
+    parser.add_argument("--no-foot-lock", action="store_true",
+                        help="integrate the model's root velocities as they are, without "
+                             "shifting the root onto the planted foot (walknet.footlock)")
+
+
+def generator_config(args):
+    from apps.cli import UserError
+    from walknet.generator import GeneratorConfig
+
+    if args.n_gibbs is not None and args.n_gibbs < 0:
+        raise UserError(f"--n-gibbs must be >= 0, got {args.n_gibbs}")
+    kw = {} if args.n_gibbs is None else {"n_gibbs": args.n_gibbs}
+    return GeneratorConfig(foot_lock=not args.no_foot_lock, **kw)
+
+
 def parse_weights(text: str, what: str) -> dict[str, float]:
     """'a:0.5,b:0.5' or 'a' -> {'a': 0.5, 'b': 0.5}; a bare name weighs 1."""
     from apps.cli import UserError
@@ -171,7 +189,7 @@ def run_generate(args) -> int:
     from walknet.bvh import Motion, write_bvh
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
     from walknet.descriptor import Descriptor
-    from walknet.generator import Generator, GeneratorConfig
+    from walknet.generator import Generator
 
     if not args.seconds > 0:
         raise UserError(f"--seconds must be positive, got {args.seconds}")
@@ -182,8 +200,7 @@ def run_generate(args) -> int:
                       function=parse_weights(args.function, "function"))
     # Validate once up front so a bad request fails before any work, with the field named.
     used = desc.validated(ck.table, clamp=args.clamp)
-    config = GeneratorConfig() if args.n_gibbs is None else GeneratorConfig(n_gibbs=args.n_gibbs)
-    gen = Generator(ck, rng=args.seed, config=config)
+    gen = Generator(ck, rng=args.seed, config=generator_config(args))
     frames = max(1, round(args.seconds * gen.fps))
     poses, path_rows = [], []
     for t in range(frames):
@@ -195,7 +212,7 @@ def run_generate(args) -> int:
     if args.json is not None:
         doc = {"fps": gen.fps, "frames": frames, "descriptor": used.to_dict(),
                "checkpoint": str(path), "seed": args.seed, "reseeds": gen.reseeds,
-               "generator": config.to_dict(), "root": path_rows}
+               "generator": gen.config.to_dict(), "root": path_rows}
         tmp = args.json.with_name(args.json.name + ".tmp")
         tmp.write_text(json.dumps(doc, indent=1))
         os.replace(tmp, args.json)

@@ -339,10 +339,13 @@ class BatchPoseDecoder:
     ``starts`` are the root states of each agent's first stepped frame: the first ``step`` places
     an agent's frame there, each later one moves it by that frame's velocity and yaw rate, as in
     :func:`raw_to_motion`. ``first=False``: the starts are the states of frames already stepped
-    (a walk that continues), so the first ``step`` moves too.
+    (a walk that continues), so the first ``step`` moves too. ``lock``: a
+    :class:`walknet.footlock.FootLock` for these agents that shifts each root to keep its planted
+    foot in place (None: the path is the velocities' integral, exactly).
     """
 
-    def __init__(self, spec: "FeatureSpec", starts: Sequence[RootState], first: bool = True):
+    def __init__(self, spec: "FeatureSpec", starts: Sequence[RootState], first: bool = True,
+                 lock=None):
         self.skeleton = spec.skeleton
         self.fps = float(spec.fps)
         self._layout = _Layout.of(self.skeleton)
@@ -353,6 +356,7 @@ class BatchPoseDecoder:
         self._xz = np.array([[s.x, s.z] for s in starts], dtype=float)
         self._yaw = np.array([s.yaw for s in starts], dtype=float)
         self._first = np.full(len(starts), bool(first))
+        self.lock = lock
 
     @property
     def num_agents(self) -> int:
@@ -368,6 +372,8 @@ class BatchPoseDecoder:
         self._xz[i] = (state.x, state.z)
         self._yaw[i] = state.yaw
         self._first[i] = first
+        if self.lock is not None:
+            self.lock.forget(i)
 
     def step_arrays(self, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local rotations (A, J, 4) and translations (A, J, 3) of raw frames (A, D_raw)."""
@@ -381,7 +387,14 @@ class BatchPoseDecoder:
         step = yaw_rotation(self._yaw).apply(vel)[:, [0, 2]]
         self._xz = self._xz + np.where(moves[:, None], step, 0.0)
         self._first[:] = False
-        return _local_pose(raw, self._xz, self._yaw, self.skeleton, self._layout)
+        rotations, translations = _local_pose(raw, self._xz, self._yaw, self.skeleton,
+                                              self._layout)
+        if self.lock is not None:
+            shift = self.lock.shift(rotations, translations)
+            self._xz = self._xz + shift
+            translations[:, self._layout.root, 0] += shift[:, 0]
+            translations[:, self._layout.root, 2] += shift[:, 1]
+        return rotations, translations
 
     def step(self, raw: np.ndarray) -> list[Pose]:
         """One Pose per agent from raw frames (A, D_raw)."""

@@ -27,7 +27,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -36,7 +36,9 @@ import torch
 from walknet.bvh import Motion, Pose
 from walknet.checkpoint import Checkpoint, CheckpointMismatch, check_skeleton
 from walknet.descriptor import Descriptor
-from walknet.features import BatchPoseDecoder, PoseDecoder, RootState, motion_to_raw
+from walknet.features import (BatchPoseDecoder, PoseDecoder, RootState, motion_to_raw,
+                              raw_to_motion)
+from walknet.footlock import FootLock, FootLockConfig, foot_point_joints, planted_heights
 
 log = logging.getLogger(__name__)
 
@@ -58,17 +60,26 @@ class GeneratorConfig:
     runaway_abs:   so is a frame with any one feature beyond this many standard deviations.
                    Recorded frames reach 45 (toe and knee off-axis angles have a tiny spread), so
                    a per-feature bound near 8 would re-seed 1.8% of real frames.
+    foot_lock:     shift the root so a planted foot stays put (:mod:`walknet.footlock`); False:
+                   the root path is the integral of the model's predicted velocities.
+    lock:          the foot lock's thresholds.
     """
 
     n_gibbs: int = 1
     sample_hidden: bool = True
     runaway_rms: float = 8.0
     runaway_abs: float = 100.0
+    foot_lock: bool = True
+    lock: FootLockConfig = field(default_factory=FootLockConfig)
 
     def __post_init__(self):
         if not isinstance(self.n_gibbs, int) or isinstance(self.n_gibbs, bool) or self.n_gibbs < 0:
             raise ValueError(f"GeneratorConfig.n_gibbs must be an integer >= 0, "
                              f"got {self.n_gibbs!r}")
+        if isinstance(self.lock, dict):
+            self.lock = FootLockConfig(**self.lock)
+        if not isinstance(self.lock, FootLockConfig):
+            raise ValueError(f"GeneratorConfig.lock must be a FootLockConfig, got {self.lock!r}")
         for name in ("runaway_rms", "runaway_abs"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
@@ -214,6 +225,7 @@ class BatchGenerator:
             self._basis = _CollapseBasis(model) if n_agents == 1 else None
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
         self._initial_window, self._starts, self._continues = self._seed(seed_window)
+        self._planted = self._planted_heights() if self.config.foot_lock else None
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------
@@ -242,7 +254,10 @@ class BatchGenerator:
         w = self._initial_window
         self._buf = torch.cat([w, w], dim=1).contiguous()
         self._pos = 0
-        self._decoder = BatchPoseDecoder(self.spec, self._starts, first=not self._continues)
+        lock = None if self._planted is None else FootLock(
+            self.skeleton, self._planted, self.fps, self.n_agents, self.config.lock)
+        self._decoder = BatchPoseDecoder(self.spec, self._starts, first=not self._continues,
+                                         lock=lock)
         self._frame = 0  # frames generated since the seed (all agents step together)
         self._noise = (-1, None)  # (block index, (n, B, G*H) uniforms) for the hidden samples
         self._last: list[Descriptor | None] = [None] * self.n_agents
@@ -260,6 +275,8 @@ class BatchGenerator:
         self._push(x)
         for i in reseeded:
             self._set_window(i, self._neutral)
+            if self._decoder.lock is not None:
+                self._decoder.lock.forget(i)
         self._frame += 1
         raw = self.spec.decode(x.numpy().astype(np.float64))
         return self._decoder.step(raw)
@@ -280,6 +297,13 @@ class BatchGenerator:
         idx = (self._pos + torch.arange(N)) % N
         self._buf[i, idx] = w
         self._buf[i, idx + N] = w
+
+    def _planted_heights(self) -> np.ndarray:
+        """The foot points' planted heights in the checkpoint's neutral window (a recorded
+        walk), for the foot lock."""
+        raw = self.spec.decode(self._neutral.numpy().astype(np.float64))
+        walk = raw_to_motion(raw, self.skeleton, RootState(0.0, 0.0, 0.0), self.fps)
+        return planted_heights(walk.world_positions()[:, foot_point_joints(self.skeleton), 1])
 
     def _agent_seeds(self, rng) -> np.ndarray:
         if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):

@@ -11,7 +11,8 @@ log = logging.getLogger("walknet.cli")
 _TRAIN_FLAGS = {  # option -> TrainConfig field, for the options a resumed run must not change
     "batch_size": "batch_size", "lr": "learning_rate", "final_lr": "final_learning_rate",
     "momentum": "momentum", "weight_decay": "weight_decay", "cd_k": "cd_k",
-    "past_noise": "past_noise", "affect_jitter": "affect_jitter", "seed": "seed",
+    "past_noise": "past_noise", "affect_jitter": "affect_jitter",
+    "balance_affect": "balance_affect", "seed": "seed",
     "threads": "threads",
 }
 
@@ -20,7 +21,7 @@ _TRAIN_FLAGS = {  # option -> TrainConfig field, for the options a resumed run m
 # checks they agree with the dataclass).
 TRAIN_DEFAULTS = {"epochs": 3000, "batch_size": 100, "learning_rate": 1e-3, "momentum": 0.9,
                   "weight_decay": 2e-4, "cd_k": 1, "past_noise": 0.0, "affect_jitter": 0.0,
-                  "seed": 0, "threads": 1}
+                  "balance_affect": 0.0, "seed": 0, "threads": 1}
 
 
 def register(subparsers) -> None:
@@ -51,6 +52,10 @@ def register(subparsers) -> None:
     p.add_argument("--affect-jitter", type=float, default=None,
                    help="uniform noise +-J added to the valence and arousal labels, so the model "
                         f"sees values between and beyond 1/2/3 (default {d.affect_jitter:g})")
+    p.add_argument("--balance-affect", type=float, default=None,
+                   help="0..1: draw windows by (frames of their valence/arousal zone)^-B, so "
+                        f"rare affect styles are seen as often as common ones at 1 "
+                        f"(default {d.balance_affect:g})")
     p.add_argument("--seed", type=int, default=None, help=f"default {d.seed}")
     p.add_argument("--threads", type=int, default=None,
                    help=f"torch threads; the same seed and threads give the same weights "

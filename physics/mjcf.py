@@ -82,6 +82,10 @@ class HumanoidConfig:
     range_margin_deg: added on both sides of the corpus range of every hinge.
     density:          kg/m^3, sizes the capsules only.
     friction:         sliding friction of the floor and the body shapes.
+    torsional_friction: resistance to spinning about the contact normal, metres (MuJoCo's
+                      condim 4; the size of a contact patch). 0: sliding friction only (condim
+                      3), where a planted foot pivots freely: on 22 recorded Bandai walks in
+                      assist mode 0.02 lowered the worst MPJPE from 8.4 to 5.3 cm.
     """
 
     body_mass: float = 73.0
@@ -96,6 +100,7 @@ class HumanoidConfig:
     range_margin_deg: float = 15.0
     density: float = 1000.0
     friction: float = 1.0
+    torsional_friction: float = 0.02
 
     def validated(self) -> "HumanoidConfig":
         for name in ("body_mass", "timestep", "stiffness_hz", "stance_stiffness_hz",
@@ -104,7 +109,8 @@ class HumanoidConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ModelBuildError(f"HumanoidConfig.{name} must be a positive number, got {v!r}")
-        for name in ("armature_ratio", "min_armature", "joint_damping", "range_margin_deg"):
+        for name in ("armature_ratio", "min_armature", "joint_damping", "range_margin_deg",
+                     "torsional_friction"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ModelBuildError(f"HumanoidConfig.{name} must be >= 0, got {v!r}")
@@ -808,8 +814,9 @@ def _xml(layout: HumanoidLayout, parts: dict, ranges: dict | None, gains: dict |
     ET.SubElement(default, "joint", damping=_f(cfg.joint_damping))
     # Contacts three timesteps stiff (MuJoCo's floor is two): with the default 0.02 s a planted
     # foot under the stiff stance servos bounces on the floor at ~15 Hz and creeps.
-    ET.SubElement(default, "geom", contype="1", conaffinity="0", condim="3",
-                  friction=f"{_f(cfg.friction)} 0.005 0.0001",
+    ET.SubElement(default, "geom", contype="1", conaffinity="0",
+                  condim="4" if cfg.torsional_friction > 0 else "3",
+                  friction=f"{_f(cfg.friction)} {_f(cfg.torsional_friction or 0.005)} 0.0001",
                   solref=f"{_f(3 * cfg.timestep)} 1", rgba="0.75 0.6 0.5 1")
     ET.SubElement(default, "site", size="0.01", rgba="1 0.2 0.2 0.5", group="4")
     ET.SubElement(default, "position", ctrllimited="false")

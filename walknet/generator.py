@@ -5,7 +5,9 @@ that window and the agent's descriptor, starts the visible units at the last fra
 ``n_gibbs`` alternating Gibbs iterations with sampled hidden units and mean visible units, and
 finishes with one mean-field pass (Taylor's generation scheme: the sampled hidden states keep the
 gait alive, the mean-field pass removes the sampling noise from the emitted frame). The frame is
-decoded to Poses by :class:`walknet.features.BatchPoseDecoder`, which integrates each root's path.
+decoded to Poses by :class:`walknet.features.BatchPoseDecoder`, which integrates each root's path
+and, unless ``GeneratorConfig.foot_lock`` is off, shifts it so a planted foot stays where it
+landed (:mod:`walknet.footlock`; the model's window keeps its own predictions).
 
 Speed: everything that depends on the descriptor alone is computed when it changes, not per
 frame. One agent (:class:`Generator`) multiplies the factors out into plain matrices for its

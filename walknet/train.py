@@ -52,6 +52,12 @@ class TrainConfig:
     ``affect_jitter`` adds uniform noise in [-j, j] to each window's valence and arousal labels:
     the corpus labels only 1, 2 and 3, while a user asks for anything in [0, 4], so jitter makes
     the model see the values between and just beyond the labels (0 = the labels as they are).
+    ``balance_affect`` reweights which windows an epoch visits by their (valence, arousal) zone:
+    each window is drawn with probability proportional to (frames of its zone)^-b, with
+    replacement, as many draws as there are windows. On Bandai the neutral zone holds 70% of the
+    frames and each valence-1 or valence-3 style under 1%, so the plain order (b = 0) teaches the
+    context gating of those styles from a few hundred minibatch rows; b = 1 visits every zone
+    equally, b = 0.5 in between.
     """
 
     epochs: int = 3000
@@ -65,6 +71,7 @@ class TrainConfig:
     cd_k: int = 1
     past_noise: float = 0.0
     affect_jitter: float = 0.0
+    balance_affect: float = 0.0
     seed: int = 0
     threads: int = 1
 
@@ -85,6 +92,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.past_noise must be >= 0, got {self.past_noise!r}")
         if not (math.isfinite(self.affect_jitter) and self.affect_jitter >= 0):
             raise ValueError(f"TrainConfig.affect_jitter must be >= 0, got {self.affect_jitter!r}")
+        if not (math.isfinite(self.balance_affect) and 0 <= self.balance_affect <= 1):
+            raise ValueError(f"TrainConfig.balance_affect must be in [0, 1], got "
+                             f"{self.balance_affect!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -215,6 +225,22 @@ def permutation(seed: int, epoch: int, n: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch]).permutation(n)
 
 
+def zone_weights(zones: np.ndarray, balance: float) -> np.ndarray:
+    """(N,) sampling probabilities of windows whose zone labels are ``zones`` (N, ...): each
+    proportional to (windows in its zone)^-balance, summing to 1."""
+    _, inverse, counts = np.unique(zones, axis=0, return_inverse=True, return_counts=True)
+    w = counts[inverse.reshape(-1)].astype(float) ** -float(balance)
+    return w / w.sum()
+
+
+def epoch_order(seed: int, epoch: int, weights: np.ndarray | None, n: int) -> np.ndarray:
+    """The windows of one epoch: a permutation, or ``n`` draws with replacement by ``weights``;
+    a function of (seed, epoch) either way."""
+    if weights is None:
+        return permutation(seed, epoch, n)
+    return np.random.default_rng([seed, epoch, 1]).choice(n, size=n, replace=True, p=weights)
+
+
 def train(data: TrainingData, out, config: TrainConfig = TrainConfig(),
           model_config: FCRBMConfig | None = None, progress: bool = True,
           on_batch: Callable[[int, int, float], None] | None = None) -> Checkpoint:
@@ -279,6 +305,8 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
     meta = {"data_fingerprint": data.fingerprint(), "n_windows": N, "config": config.to_dict()}
     neutral = data.neutral_window()
     affect = [data.table.valence_index, data.table.arousal_index]
+    weights = None if not config.balance_affect else zone_weights(
+        data.z[data.current][:, affect], config.balance_affect)
 
     def checkpoint(complete: bool) -> Checkpoint:
         record = _record(data, config, state, n_batches, complete)
@@ -297,7 +325,7 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
         with _DeferredInterrupt() as interrupt:
             while state.epoch < config.epochs:
                 mom = config.momentum_at(state.epoch)
-                order = permutation(config.seed, state.epoch, N)
+                order = epoch_order(config.seed, state.epoch, weights, N)
                 bar.set_description(f"epoch {state.epoch + 1}/{config.epochs}")
                 rollback = _snapshot(params, momenta, rng, state)
                 while state.batch < n_batches:

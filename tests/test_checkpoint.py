@@ -16,7 +16,8 @@ from walknet.checkpoint import Checkpoint, CheckpointError, CheckpointMismatch
 from walknet.corpus import Corpus
 from walknet.fcrbm import PARAMETER_NAMES
 from walknet.synthetic import make_walk
-from walknet.train import TrainConfig, TrainingData, TrainingDiverged, resume, train
+from walknet.train import (TrainConfig, TrainingData, TrainingDiverged, epoch_order, resume, train,
+                           zone_weights)
 
 from _model_helpers import TAKES, synthetic_data, tiny_model_config, train_tiny
 
@@ -151,6 +152,30 @@ def test_affect_jitter_changes_training_reproducibly_and_is_validated(tmp_path):
     assert a.record["config"]["affect_jitter"] == 0.5
     with pytest.raises(ValueError, match="affect_jitter"):
         TrainConfig(affect_jitter=-0.1)
+
+
+def test_zone_balancing_draws_every_affect_zone_equally_often_at_one():
+    zones = np.array([[2, 2]] * 90 + [[3, 3]] * 9 + [[1, 1]] * 1, dtype=float)
+    w = zone_weights(zones, 1.0)
+    assert w.sum() == pytest.approx(1.0)
+    assert [w[:90].sum(), w[90:99].sum(), w[99:].sum()] == pytest.approx([1 / 3] * 3)
+    # 0.5: halfway on the log scale between the data's shares and equal shares
+    half = zone_weights(zones, 0.5)
+    assert half[:90].sum() / half[99:].sum() == pytest.approx(90 ** 0.5)
+    order = epoch_order(3, 7, w, len(zones))
+    assert len(order) == len(zones) and np.array_equal(order, epoch_order(3, 7, w, len(zones)))
+    assert not np.array_equal(order, epoch_order(3, 8, w, len(zones)))
+    rare = np.mean([np.isin(epoch_order(0, e, w, 100), [99]).mean() for e in range(200)])
+    assert rare == pytest.approx(1 / 3, abs=0.03)
+
+
+def test_balanced_training_is_reproducible_and_validated(tmp_path):
+    a = train_tiny(tmp_path / "a.safetensors", epochs=1, seed=5, balance_affect=1.0)
+    b = train_tiny(tmp_path / "b.safetensors", epochs=1, seed=5, balance_affect=1.0)
+    assert same_weights(a, b) and a.record["config"]["balance_affect"] == 1.0
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="balance_affect"):
+            TrainConfig(balance_affect=bad)
 
 
 def test_interrupted_training_resumes_to_the_same_weights(tmp_path):

@@ -83,9 +83,11 @@ class HumanoidConfig:
     density:          kg/m^3, sizes the capsules only.
     friction:         sliding friction of the floor and the body shapes.
     torsional_friction: resistance to spinning about the contact normal, metres (MuJoCo's
-                      condim 4; the size of a contact patch). 0: sliding friction only (condim
-                      3), where a planted foot pivots freely: on 22 recorded Bandai walks in
-                      assist mode 0.02 lowered the worst MPJPE from 8.4 to 5.3 cm.
+                      condim 4; about a contact patch's size). 0 (condim 3, the default): a
+                      planted foot pivots freely. Measured on 22 recorded Bandai walks at a 4 Hz
+                      assist, 0.02 changes the worst MPJPE only from 4.4 to 4.3 cm, and it made
+                      the balance mode (tuned without it) fall on 5 of 7 recorded walks instead of
+                      3 of 7, so it is off.
     """
 
     body_mass: float = 73.0
@@ -100,7 +102,7 @@ class HumanoidConfig:
     range_margin_deg: float = 15.0
     density: float = 1000.0
     friction: float = 1.0
-    torsional_friction: float = 0.02
+    torsional_friction: float = 0.0
 
     def validated(self) -> "HumanoidConfig":
         for name in ("body_mass", "timestep", "stiffness_hz", "stance_stiffness_hz",

@@ -82,8 +82,9 @@ class TrackerConfig:
                    (weight and push) instead of nobody. Measured worse (more foot sliding), off.
     stance_height: a sole within this of the floor, metres, counts as planted (contact_feedforward).
     assist_hz:     natural frequency of the assist's root PD, horizontal and rotation, Hz. 4: on
-                   22 recorded Bandai walks every MPJPE is under 5 cm (worst 4.3) with a median
-                   assist of 0.54 m g; 3 Hz left the worst at 5.3 cm for about the same assist.
+                   22 recorded Bandai walks every MPJPE is under 5 cm (worst 4.4) with a median
+                   assist of 0.57 m g; 3 Hz left 4 of them over 5 cm (worst 8.4, elderly) for
+                   0.56 m g, 5 Hz reaches a worst of 3.7 cm for 0.60 m g.
     assist_vertical_hz: the same for the root's height.
     assist_damping: the assist's damping ratio.
     fall_distance: mean joint deviation from the reference, metres, that counts as a fall.

@@ -121,6 +121,18 @@ def test_every_hinge_has_a_servo_with_inertia_scaled_gains(humanoid):
     assert all(m.actuator_gainprm[len(hinges):, 0] == 0)
 
 
+def test_torsional_friction_is_off_by_default_and_an_option(humanoid, walk):
+    m = humanoid.model
+    sole = m.geom("geom_Foot_L").id
+    assert m.geom_condim[sole] == 3
+    twisting = load_humanoid(build_humanoid(walk.skeleton, HumanoidConfig(torsional_friction=0.02),
+                                            reference=walk)).model
+    assert twisting.geom_condim[sole] == 4
+    assert twisting.geom_friction[sole][1] == pytest.approx(0.02)
+    with pytest.raises(ModelBuildError, match="torsional_friction"):
+        build_humanoid(walk.skeleton, HumanoidConfig(torsional_friction=-1.0), reference=walk)
+
+
 def test_building_is_deterministic(walk):
     assert build_humanoid(walk.skeleton, reference=walk) == build_humanoid(walk.skeleton,
                                                                            reference=walk)

@@ -152,9 +152,9 @@ def add_sampling_options(parser) -> None:
     """The GeneratorConfig options that ``generate`` and ``eval`` share."""
     parser.add_argument("--n-gibbs", type=int, default=None,
                         help="sampled Gibbs iterations per frame (default: GeneratorConfig's)")
-    parser.add_argument("--no-foot-lock", action="store_true",
-                        help="integrate the model's root velocities as they are, without "
-                             "shifting the root onto the planted foot (walknet.footlock)")
+    parser.add_argument("--foot-lock", action="store_true",
+                        help="shift the root so a planted foot stays put (walknet.footlock): "
+                             "less kinematic foot sliding, a jerkier root")
 
 
 def generator_config(args):
@@ -164,7 +164,7 @@ def generator_config(args):
     if args.n_gibbs is not None and args.n_gibbs < 0:
         raise UserError(f"--n-gibbs must be >= 0, got {args.n_gibbs}")
     kw = {} if args.n_gibbs is None else {"n_gibbs": args.n_gibbs}
-    return GeneratorConfig(foot_lock=not args.no_foot_lock, **kw)
+    return GeneratorConfig(foot_lock=args.foot_lock, **kw)
 
 
 def parse_weights(text: str, what: str) -> dict[str, float]:

@@ -92,14 +92,14 @@ def test_generate_writes_a_bvh_and_the_root_path(ckpt, tmp_path, capsys):
     np.testing.assert_allclose(root[:, [0, 2]], xz, atol=1e-5)
 
 
-def test_generate_records_and_can_turn_off_the_foot_lock(ckpt, tmp_path):
+def test_generate_records_and_can_turn_on_the_foot_lock(ckpt, tmp_path):
     roots = {}
-    for flag in ([], ["--no-foot-lock"]):
+    for flag in ([], ["--foot-lock"]):
         js = tmp_path / f"w{len(flag)}.json"
         assert main(["generate", "--checkpoint", str(ckpt), "--seconds", "2", "--out",
                      str(tmp_path / "w.bvh"), "--json", str(js), *flag]) == 0
         doc = json.loads(js.read_text())
-        assert doc["generator"]["foot_lock"] is (not flag)
+        assert doc["generator"]["foot_lock"] is bool(flag)
         roots[bool(flag)] = np.array([[r["x"], r["z"]] for r in doc["root"]])
     # Same poses, same seed: only the lock's shifts of the root separate the two paths.
     assert roots[True].shape == roots[False].shape

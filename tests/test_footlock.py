@@ -122,3 +122,22 @@ def test_the_shipped_walk_keeps_its_stance_foot_planted_with_the_lock_and_glides
              for on, m in walks.items()}
     assert slide[True] < 0.6 * slide[False]
     np.testing.assert_array_equal(walks[True].rotations, walks[False].rotations)
+
+
+def _root_acceleration(motion: Motion) -> float:
+    """RMS planar acceleration of the body root, m/s^2."""
+    r = motion.world_positions()[:, motion.skeleton.root_index()][:, [0, 2]]
+    a = np.diff(r, 2, axis=0) * motion.fps ** 2
+    return float(np.sqrt((a ** 2).sum(-1).mean()))
+
+
+def test_smoothing_trades_a_little_glide_for_a_smooth_root(shipped):
+    def walk(smoothing):
+        config = GeneratorConfig(foot_lock=True, lock=FootLockConfig(smoothing_s=smoothing))
+        return Generator(shipped, rng=1, config=config).generate(Descriptor(), 300).slice(60)
+
+    exact, smooth = walk(0.0), walk(0.05)
+    assert _root_acceleration(smooth) < 0.6 * _root_acceleration(exact)
+    assert _stance_speed(exact) < _stance_speed(smooth)
+    with pytest.raises(ValueError, match="smoothing_s"):
+        FootLockConfig(smoothing_s=0.01)

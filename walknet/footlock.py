@@ -20,7 +20,21 @@ and one half-planted point is half corrected. A point without a previous positio
 frame, a re-seed) has weight 0.
 
 Cost: forward kinematics of the leg chains only, vectorised over agents (numpy quaternion
-products), about 0.1 ms per frame for one agent; ``GeneratorConfig.foot_lock=False`` turns it off.
+products), about 0.1 ms per frame for one agent. ``GeneratorConfig(foot_lock=True)`` turns it on.
+
+The trade-off, measured on the shipped model's neutral walk (20 s; physics in assist mode):
+
+    lock                  kinematic slide  stance foot  root accel RMS  assist   physics slide
+    off                   40 cm/s          0.37 m/s     2.7 m/s^2       0.76 mg  11.0 cm/s
+    on                    15               0.04         16.4            1.51      8.6
+    on, smoothing 0.05 s  29               0.25         7.0             0.88     10.1
+
+(recorded Bandai walks: stance foot 0.013 m/s, root acceleration 3.3 m/s^2.) The generated legs
+jitter from frame to frame (the sampled hidden units; foot acceleration relative to the root
+30 m/s^2 RMS against 14 recorded), so a root pinned to the stance foot jerks with them;
+``smoothing_s`` passes the correction through a critically damped follower instead, which keeps
+the root smooth but lets most of the glide back. Hence off by default: a kinematic export that
+must not slide turns it on, a physics tracker is better fed the smooth path.
 """
 from __future__ import annotations
 
@@ -36,18 +50,24 @@ from walknet.gait import GaitJoints
 
 @dataclass
 class FootLockConfig:
-    """Thresholds of the planted-point weights (metres and metres per second)."""
+    """Thresholds of the planted-point weights (metres and metres per second), and the time
+    constant of the correction's smoothing (0: applied as computed, the foot held exactly)."""
 
     height_margin: float = 0.02
     height_fade: float = 0.05
     slow_speed: float = 0.5
     fast_speed: float = 1.5
+    smoothing_s: float = 0.0
 
     def __post_init__(self):
         check_numbers(self, "FootLockConfig", lower=0.0)
         if self.height_fade <= self.height_margin:
             raise ValueError(f"FootLockConfig.height_fade ({self.height_fade}) must exceed "
                              f"height_margin ({self.height_margin})")
+        if self.smoothing_s and self.smoothing_s < 0.02:
+            raise ValueError(f"FootLockConfig.smoothing_s must be 0 (none) or at least 0.02 s "
+                             f"(the follower is unstable below half a 30 fps frame), got "
+                             f"{self.smoothing_s}")
         if self.fast_speed <= self.slow_speed:
             raise ValueError(f"FootLockConfig.fast_speed ({self.fast_speed}) must exceed "
                              f"slow_speed ({self.slow_speed})")
@@ -174,25 +194,43 @@ class FootLock:
             raise ValueError(f"fps must be positive, got {fps!r}")
         self.fps = float(fps)
         self._fk = ChainKinematics(skeleton, self.points)
+        # Foot points on the model's own path (without the lock's offset), last frame.
         self._prev = np.zeros((n_agents, len(self.points), 2))
         self._known = np.zeros(n_agents, dtype=bool)
+        self._target = np.zeros((n_agents, 2))     # summed corrections: the offset to reach
+        self._applied = np.zeros((n_agents, 2))    # the offset applied so far
+        self._rate = np.zeros((n_agents, 2))       # its rate of change, m/s (the smoothing)
         self.last_weights = np.zeros((n_agents, len(self.points)))
 
     def forget(self, i: int | np.ndarray) -> None:
-        """Agent(s) ``i`` jumped (a re-seed, a new start): no lock on their next frame."""
+        """Agent(s) ``i`` jumped (a re-seed, a new start): no lock on their next frame, and
+        no correction still pending from before the jump."""
         self._known[i] = False
+        self._target[i] = self._applied[i]
+        self._rate[i] = 0.0
 
     def shift(self, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
         """(A, 2) floor shift (file X, Z) to add to each agent's root for this frame's pose
-        (rotations (A, J, 4), translations (A, J, 3), root already on its unlocked path)."""
+        (rotations (A, J, 4), translations (A, J, 3), root where the last shift left it)."""
         pts = self._fk.positions(rotations, translations)       # (A, P, 3)
-        floor = pts[..., [0, 2]]
-        disp = floor - self._prev
+        model = pts[..., [0, 2]] - self._applied[:, None]
+        disp = model - self._prev
         speeds = np.linalg.norm(disp, axis=-1) * self.fps
         w = lock_weights(pts[..., 1], self.planted, speeds, self.config)
         w[~self._known] = 0.0
-        s = root_shift(disp, w)
-        self._prev = floor + s[:, None]
+        self._target += root_shift(disp, w)
+        self._prev = model
         self._known[:] = True
         self.last_weights = w
-        return s
+        before = self._applied.copy()
+        tau = self.config.smoothing_s
+        if tau > 0:
+            # A critically damped follower of the target (semi-implicit Euler, stable for
+            # dt < 2 tau): the slow glide of a stance is taken out, the frame-to-frame jitter of
+            # the legs is not handed on to the whole body.
+            dt, k = 1.0 / self.fps, 1.0 / tau
+            self._rate += dt * (k * k * (self._target - self._applied) - 2.0 * k * self._rate)
+            self._applied += dt * self._rate
+        else:
+            self._applied = self._target.copy()
+        return self._applied - before

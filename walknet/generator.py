@@ -6,8 +6,8 @@ that window and the agent's descriptor, starts the visible units at the last fra
 finishes with one mean-field pass (Taylor's generation scheme: the sampled hidden states keep the
 gait alive, the mean-field pass removes the sampling noise from the emitted frame). The frame is
 decoded to Poses by :class:`walknet.features.BatchPoseDecoder`, which integrates each root's path
-and, unless ``GeneratorConfig.foot_lock`` is off, shifts it so a planted foot stays where it
-landed (:mod:`walknet.footlock`; the model's window keeps its own predictions).
+and, with ``GeneratorConfig.foot_lock``, shifts it so a planted foot stays where it landed
+(:mod:`walknet.footlock`; the model's window keeps its own predictions).
 
 Speed: everything that depends on the descriptor alone is computed when it changes, not per
 frame. One agent (:class:`Generator`) multiplies the factors out into plain matrices for its
@@ -62,8 +62,13 @@ class GeneratorConfig:
     runaway_abs:   so is a frame with any one feature beyond this many standard deviations.
                    Recorded frames reach 45 (toe and knee off-axis angles have a tiny spread), so
                    a per-feature bound near 8 would re-seed 1.8% of real frames.
-    foot_lock:     shift the root so a planted foot stays put (:mod:`walknet.footlock`); False:
-                   the root path is the integral of the model's predicted velocities.
+    foot_lock:     shift the root so a planted foot stays put (:mod:`walknet.footlock`). Off by
+                   default: on the shipped model it cuts a neutral walk's kinematic foot sliding
+                   from 40 to 15 cm/s, but the root then inherits the legs' frame-to-frame
+                   jitter (planar acceleration 16 m/s^2 RMS against 2.7 without and 3.3 in
+                   recorded walks), and a physics tracker following it needs twice the assist
+                   (1.5 against 0.76 m g). Off: the root path is the integral of the model's
+                   predicted velocities.
     lock:          the foot lock's thresholds.
     """
 
@@ -71,7 +76,7 @@ class GeneratorConfig:
     sample_hidden: bool = True
     runaway_rms: float = 8.0
     runaway_abs: float = 100.0
-    foot_lock: bool = True
+    foot_lock: bool = False
     lock: FootLockConfig = field(default_factory=FootLockConfig)
 
     def __post_init__(self):

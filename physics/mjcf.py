@@ -462,7 +462,6 @@ def _end_site(plan: _Plan, k: int) -> np.ndarray | None:
 
 def _stature_estimate(plan: _Plan) -> float:
     """Stature from the hip joints' height (Drillis & Contini), to size parts the skeleton lacks."""
-    sk = plan.skeleton
     thighs = [k for k in plan.body_joints if plan.classes[k] == "thigh"]
     feet = [k for k in plan.body_joints if plan.classes[k] == "foot"]
     hip = np.mean([plan.world_pos[k, 2] for k in thighs])
@@ -543,7 +542,7 @@ def _scale_message(height: float, scale: float) -> str:
 
 def _feet_shapes(plan: _Plan, shapes: dict, H: float, config: HumanoidConfig) -> None:
     """Boxes for each foot and its toes, soles on the floor in the mean pose."""
-    sk, P = plan.skeleton, plan.world_pos
+    P = plan.world_pos
     row = anth.segment_params("foot", config.sex)
     foot_len = row.length * H
     width = anth.FOOT_WIDTH * H

@@ -10,7 +10,8 @@
 3. The condensed QP on one recorded controller state, solver against solver (casadi plugins):
    microseconds per solve, best of 3.
 
-With ``--table TAKE ...`` it instead tracks each take whole in the three modes and prints the
+With ``--table TAKE ...`` it instead tracks each take whole in the three modes (with no QP time
+limit, so that the machine's load cannot change who falls) and prints the
 comparison the balance issue asks for: survival (time to the first fall) and falls, MPJPE,
 foot sliding of the kinematic input and of the physics output, penetration, assist share and
 real-time factor, plus a push test (``--push N``: N newtons for 0.2 s on the pelvis from the
@@ -40,6 +41,7 @@ seconds per second of the run's own CPU time) moves less.
 from __future__ import annotations
 
 import argparse
+import math
 import logging
 import time
 from pathlib import Path
@@ -72,11 +74,14 @@ def parse_rate(text: str) -> dict:
     return out
 
 
-def mode_config(mode: str, rate: dict | None = None) -> TrackerConfig:
-    """The tracker's config for ``mode``; ``rate`` BalanceConfig keywords (None: defaults)."""
+def mode_config(mode: str, rate: dict | None = None, offline: bool = False) -> TrackerConfig:
+    """The tracker's config for ``mode``; ``rate`` BalanceConfig keywords (None: defaults).
+    ``offline``: no QP time limit, so that survival does not depend on the machine's load (the
+    limit's PD fallback is a real-time safeguard; the tables run offline, as the report does)."""
     cfg = TrackerConfig(mode=mode)
-    if mode == "balance" and rate:
-        cfg.balance = BalanceConfig(**rate)
+    if mode == "balance" and (rate or offline):
+        cfg.balance = BalanceConfig(**(rate or {}), **({"solve_timeout_s": math.inf}
+                                                        if offline else {}))
     if mode == "balance" and FOOT_LOCK:
         cfg.repair = RepairConfig(foot_lock=True)
     return cfg
@@ -161,7 +166,7 @@ def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: floa
            rate: dict | None = None):
     """Track ``motion`` with ``force`` (N, MuJoCo frame) on the root for ``length_s`` from
     ``start_s``; the tracker afterwards."""
-    tracker = Tracker(model, motion, mode_config(mode, rate))
+    tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
     a, b = int(round(start_s * 30)), int(round((start_s + length_s) * 30))
     for i in range(motion.num_frames - 1):
         tracker.data.xfrc_applied[tracker.root_body, :3] = force if a <= i < b else 0.0
@@ -174,13 +179,16 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
               f"{'assist':>6s} {'RT x':>5s}")
     print(header)
+    rows = {mode: [] for mode in MODES}
+    pushes = {mode: [] for mode in MODES}
     for path in takes:
         motion = read_bvh(path).resample(30.0)
         model = find_model(motion.skeleton) or build_humanoid(motion.skeleton, None, motion)
         model = str(model) if isinstance(model, Path) else model
         for mode in MODES:
-            tracker = Tracker(model, motion, mode_config(mode, rate))
+            tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
             r = table_row(tracker.run(), tracker)
+            rows[mode].append(r)
             print(f"{path.name[:44]:44s} {mode:8s} {r['survival_s']:5.1f}/{r['duration_s']:<3.0f}"
                   f" {r['falls']:5d} {r['mpjpe_cm']:6.1f}c {r['slide_kin']:9.1f} "
                   f"{r['slide_phys']:10.1f} {r['slide_phys'] / r['slide_kin']:6.2f} "
@@ -200,11 +208,36 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
                 out = []
                 for name, d in (("side", side), ("behind", fwd)):
                     tr = pushed(model, motion, mode, push * d, rate=rate)
+                    pushes[mode].append(tr.falls == 0)
                     first = tr.fall_times[0] if tr.fall_times else None
                     out.append(f"{name}: {tr.falls} falls"
                                + (f" (first {first:.1f} s)" if first is not None else ""))
                 print(f"{'  push %g N x 0.2 s at 1 s' % push:44s} {mode:8s} " + ", ".join(out),
                       flush=True)
+    print(f"\nsummary over {len(takes)} take(s):")
+    for mode in MODES:
+        print("  " + summary_line(mode, rows[mode], pushes[mode]))
+
+
+def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
+    """One mode's aggregate: walks tracked without a fall, MPJPE, sliding, assist, speed."""
+    if not rows:
+        return f"{mode}: no takes"
+    mp = np.array([r["mpjpe_cm"] for r in rows])
+    kin = np.array([r["slide_kin"] for r in rows])
+    phys = np.array([r["slide_phys"] for r in rows])
+    both = np.isfinite(kin) & np.isfinite(phys)
+    line = (f"{mode:8s} {sum(r['falls'] == 0 for r in rows)}/{len(rows)} without a fall "
+            f"({sum(r['falls'] for r in rows)} falls); MPJPE median {np.median(mp):.1f} cm, "
+            f"max {mp.max():.1f}, under 5 cm on {int((mp < 5).sum())}; sliding median kinematic "
+            f"{np.median(kin[both]):.1f} -> physics {np.median(phys[both]):.1f} cm/s (physics "
+            f"lower on {int((phys[both] < kin[both]).sum())} of {int(both.sum())}); penetration max "
+            f"{max(r['pen_max_cm'] for r in rows):.2f} cm; assist median "
+            f"{np.median([r['assist'] for r in rows]):.2f} m g; real time x median "
+            f"{np.median([r['rtf'] for r in rows]):.1f}")
+    if pushes:
+        line += f"; pushes survived {sum(pushes)}/{len(pushes)}"
+    return line
 
 
 def generated_cases(seconds: float) -> list[tuple[str, list]]:
@@ -270,11 +303,11 @@ def run_generated(seconds: float, stream: bool, rate: dict | None) -> None:
         reseeds = gen.reseeds
         if stream:
             reference = _Scripted(gen, descs)
-            tracker = Tracker(model, reference, mode_config("balance", rate))
+            tracker = Tracker(model, reference, mode_config("balance", rate, offline=True))
             result = tracker.run(max_frames=len(descs) - 2)
         else:
             motion = Motion.from_poses([gen.step(d) for d in descs], gen.fps, name)
-            tracker = Tracker(model, motion, mode_config("balance", rate))
+            tracker = Tracker(model, motion, mode_config("balance", rate, offline=True))
             result = tracker.run()
         r = table_row(result, tracker)
         totals.append(r)

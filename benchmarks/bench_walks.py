@@ -82,9 +82,9 @@ def main(argv=None) -> int:
     skip = int(round(SKIP_S * ck.spec.fps))
     print(f"{args.checkpoint or default_checkpoint_path()}: {args.seeds} walks of "
           f"{args.seconds:g} s per descriptor, first {SKIP_S:g} s dropped\n")
-    print("| descriptor | root speed | steps/s | turn rate | stance-foot speed | foot sliding "
-          "| re-seeds |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    header = ("| {} | root speed | steps/s | turn rate | stance-foot speed | foot sliding "
+              "| re-seeds |\n| --- | --- | --- | --- | --- | --- | --- |")
+    print(header.format("descriptor"))
     for name, d in DESCRIPTORS.items():
         vals, reseeds = [], []
         for seed in range(args.seeds):
@@ -94,6 +94,7 @@ def main(argv=None) -> int:
         print(row(name, np.nanmean(vals, axis=0), "/".join(map(str, reseeds))), flush=True)
     if args.data.is_dir():
         print("\nrecorded takes, measured the same way:\n")
+        print(header.format("recorded take"))
         for stem in RECORDED:
             path = args.data / f"{stem}.bvh.gz"
             if path.exists():

@@ -33,6 +33,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-physics", action="store_true", help="kinematic only (no MuJoCo tracking)")
     p.add_argument("--pd", action="store_true", help="track with PD only (no assist forces)")
     p.add_argument("--no-ghost", action="store_true", help="hide the kinematic target")
+    p.add_argument("--foot-lock", action="store_true",
+                   help="start with the foot lock on (F toggles it: walknet.footlock)")
     p.add_argument("--no-panel", action="store_true", help="hide the control panel")
     p.add_argument("--seed", type=int, default=0, help="sampling seed of agent 0 (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (headless)")
@@ -91,7 +93,8 @@ def build_session(args):
     timeline = Timeline.load(args.script, table) if args.script else None
     source = BatchGenerator(checkpoint, args.crowd, rng=args.seed)
     controls = Controls(table=table, physics=not args.no_physics, assist=not args.pd,
-                        ghost=not args.no_ghost, follow_path=args.follow)
+                        ghost=not args.no_ghost, follow_path=args.follow,
+                        foot_lock=args.foot_lock)
     physics = None
     if not args.no_physics:
         # A humanoid shaped by the model's own neutral walk when no shipped MJCF matches.

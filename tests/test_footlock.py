@@ -124,6 +124,19 @@ def test_the_shipped_walk_keeps_its_stance_foot_planted_with_the_lock_and_glides
     np.testing.assert_array_equal(walks[True].rotations, walks[False].rotations)
 
 
+def test_switching_the_lock_on_mid_walk_plants_the_feet_from_then_on(shipped):
+    gen = Generator(shipped, rng=1)
+    gen.generate(Descriptor(), 60)
+    assert not gen.foot_lock
+    gliding = gen.generate(Descriptor(), 120)
+    gen.set_foot_lock(True)
+    planted = gen.generate(Descriptor(), 120)
+    assert gen.foot_lock and gen.config.foot_lock
+    assert _stance_speed(gliding) > 0.2 > 0.05 > _stance_speed(planted)
+    gen.set_foot_lock(False)
+    assert not gen.foot_lock
+
+
 def _root_acceleration(motion: Motion) -> float:
     """RMS planar acceleration of the body root, m/s^2."""
     r = motion.world_positions()[:, motion.skeleton.root_index()][:, [0, 2]]

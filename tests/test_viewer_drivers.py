@@ -228,6 +228,7 @@ def test_other_keys_toggle_and_request():
     assert c.handle_key("f12") and c.screenshot
     assert c.handle_key("f9") and c.recording
     assert c.handle_key("g") and not c.ghost
+    assert not c.foot_lock and c.handle_key("f") and c.foot_lock
     assert not c.handle_key("q")
 
 

@@ -168,6 +168,22 @@ def test_physics_follows_its_toggles(checkpoint, physics):
     assert s.agents[0].tracker.mode == "pd"
 
 
+def test_the_foot_lock_toggle_reaches_the_generator_and_keeps_the_walk_in_place(checkpoint):
+    s = session(checkpoint)
+    s.step()
+    assert not s.source.foot_lock
+    before = s.state(s.agents[0])
+    s.controls.handle_key("f")
+    s.step()
+    assert s.source.foot_lock
+    after = s.state(s.agents[0])
+    # No jump on switching: one frame's travel at most.
+    assert np.hypot(after.x - before.x, after.z - before.z) < 0.2
+    s.controls.foot_lock = False
+    s.step()
+    assert not s.source.foot_lock
+
+
 def test_reset_replays_the_walk_from_the_start(checkpoint):
     s = session(checkpoint)
     first = [s.step() or s.agents[0].target.rotations.copy() for _ in range(3)]

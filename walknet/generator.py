@@ -29,7 +29,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -232,7 +232,7 @@ class BatchGenerator:
             self._basis = _CollapseBasis(model) if n_agents == 1 else None
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
         self._initial_window, self._starts, self._continues = self._seed(seed_window)
-        self._planted = self._planted_heights() if self.config.foot_lock else None
+        self._planted = None
         self.reset()
 
     # --- public API -----------------------------------------------------------------------------
@@ -261,10 +261,8 @@ class BatchGenerator:
         w = self._initial_window
         self._buf = torch.cat([w, w], dim=1).contiguous()
         self._pos = 0
-        lock = None if self._planted is None else FootLock(
-            self.skeleton, self._planted, self.fps, self.n_agents, self.config.lock)
         self._decoder = BatchPoseDecoder(self.spec, self._starts, first=not self._continues,
-                                         lock=lock)
+                                         lock=self._new_lock())
         self._frame = 0  # frames generated since the seed (all agents step together)
         self._noise = (-1, None)  # (block index, (n, B, G*H) uniforms) for the hidden samples
         self._last: list[Descriptor | None] = [None] * self.n_agents
@@ -288,7 +286,26 @@ class BatchGenerator:
         raw = self.spec.decode(x.numpy().astype(np.float64))
         return self._decoder.step(raw)
 
+    @property
+    def foot_lock(self) -> bool:
+        """Whether the foot lock is on (see ``GeneratorConfig.foot_lock``)."""
+        return self._decoder.lock is not None
+
+    def set_foot_lock(self, on: bool) -> None:
+        """Turn the foot lock on or off from the next frame on; the walk continues where it is
+        (a lock switched on holds nothing until each foot's next frame)."""
+        if bool(on) != self.foot_lock:
+            self.config = replace(self.config, foot_lock=bool(on))
+            self._decoder.lock = self._new_lock()
+
     # --- internals ------------------------------------------------------------------------------
+
+    def _new_lock(self) -> FootLock | None:
+        if not self.config.foot_lock:
+            return None
+        if self._planted is None:
+            self._planted = self._planted_heights()
+        return FootLock(self.skeleton, self._planted, self.fps, self.n_agents, self.config.lock)
 
     def _window(self) -> torch.Tensor:
         return self._buf[:, self._pos:self._pos + self._n_past]
@@ -465,6 +482,14 @@ class Generator:
     @property
     def reseeds(self) -> int:
         return self._batch.reseeds
+
+    @property
+    def foot_lock(self) -> bool:
+        return self._batch.foot_lock
+
+    def set_foot_lock(self, on: bool) -> None:
+        """See :meth:`BatchGenerator.set_foot_lock`."""
+        self._batch.set_foot_lock(on)
 
     @property
     def state(self) -> RootState:

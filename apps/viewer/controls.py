@@ -29,6 +29,7 @@ KEY_HELP = {
     "space": "pause",
     "r": "reset",
     "g / t / p": "ghost / trail / physics on-off",
+    "f": "foot lock on-off (the kinematic root follows the planted foot)",
     "f9": "record mp4 on/off",
     "f12": "screenshot",
 }
@@ -79,6 +80,7 @@ class Controls:
     paused: bool = False
     recording: bool = False
     follow_path: bool = False
+    foot_lock: bool = False
     reset: bool = False
     screenshot: bool = False
 
@@ -134,6 +136,8 @@ class Controls:
             self.trail = not self.trail
         elif key == "p":
             self.physics = not self.physics
+        elif key == "f":
+            self.foot_lock = not self.foot_lock
         elif key == "f9":
             self.recording = not self.recording
         elif key == "f12":

@@ -144,7 +144,8 @@ class Panel:
     def _toggles(self, c: Controls) -> None:
         for i, (name, label) in enumerate((("physics", "physics"), ("assist", "assist"),
                                            ("ghost", "ghost"), ("trail", "trail"),
-                                           ("paused", "pause"), ("follow_path", "follow path"))):
+                                           ("paused", "pause"), ("follow_path", "follow path"),
+                                           ("foot_lock", "foot lock (F)"))):
             changed, v = imgui.checkbox(label, getattr(c, name))
             self._keep(f"toggle {name}")
             if changed:

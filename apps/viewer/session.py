@@ -54,7 +54,8 @@ PATH_RGBA = (0.20, 0.65, 0.30, 0.55)
 
 
 class PoseSource(Protocol):
-    """What the session needs of a generator (walknet.generator.BatchGenerator has it)."""
+    """What the session needs of a generator (walknet.generator.BatchGenerator has it). The foot
+    lock toggle also uses ``foot_lock`` and ``set_foot_lock(on)`` where the source has them."""
 
     n_agents: int
     skeleton: Skeleton
@@ -437,6 +438,7 @@ class Session:
             self.cpu_times.add(cpu - self._last_cpu)
         self._last_wall, self._last_cpu = now, cpu
         descriptors = self._descriptors()
+        self._apply_foot_lock()
         with self.watch("generate"):
             poses = self.source.step(descriptors, clamp=True)
         for a, p in zip(self.agents, poses):
@@ -452,6 +454,15 @@ class Session:
         self.t += 1.0 / self.fps
         self.frame += 1
         self._record()
+
+    def _apply_foot_lock(self) -> None:
+        set_lock = getattr(self.source, "set_foot_lock", None)
+        if set_lock is None:
+            if self.controls.foot_lock:
+                log.warning("this pose source has no foot lock; the toggle is ignored")
+                self.controls.foot_lock = False
+        elif self.controls.foot_lock != self.source.foot_lock:
+            set_lock(self.controls.foot_lock)
 
     def _world(self, poses: list[Pose]) -> np.ndarray:
         """(N, J, 3) world joint positions (Y up) of N poses in one forward-kinematics call:

@@ -142,15 +142,15 @@ class Panel:
         imgui.new_line()
 
     def _toggles(self, c: Controls) -> None:
-        for i, (name, label) in enumerate((("physics", "physics"), ("assist", "assist"),
-                                           ("ghost", "ghost"), ("trail", "trail"),
-                                           ("paused", "pause"), ("follow_path", "follow path"),
-                                           ("foot_lock", "foot lock (F)"))):
+        toggles = (("physics", "physics"), ("assist", "assist"), ("ghost", "ghost"),
+                   ("trail", "trail"), ("paused", "pause"), ("follow_path", "follow path"),
+                   ("foot_lock", "foot lock (F)"))
+        for i, (name, label) in enumerate(toggles):
             changed, v = imgui.checkbox(label, getattr(c, name))
             self._keep(f"toggle {name}")
             if changed:
                 setattr(c, name, v)
-            if i % 3 != 2:
+            if i % 3 != 2 and i != len(toggles) - 1:
                 imgui.same_line(spacing=14)
         if imgui.button("reset (R)"):
             c.reset = True

@@ -26,7 +26,7 @@ from physics.metrics import motion_metrics  # noqa: E402
 from walknet.bvh import Motion, read_bvh  # noqa: E402
 from walknet.checkpoint import Checkpoint, default_checkpoint_path  # noqa: E402
 from walknet.descriptor import Descriptor  # noqa: E402
-from walknet.footlock import foot_point_joints  # noqa: E402
+from walknet.footlock import stance_speed  # noqa: E402
 from walknet.gait import gait_features  # noqa: E402
 from walknet.generator import Generator  # noqa: E402
 
@@ -45,14 +45,6 @@ RECORDED = ["dataset-2/dataset-2_walk_normal_001", "dataset-2/dataset-2_walk_act
             "dataset-1/dataset-1_walk_happy_001", "dataset-1/dataset-1_walk_sad_001",
             "dataset-2/dataset-2_walk_elderly_001"]
 SKIP_S = 3.0
-
-
-def stance_speed(motion: Motion) -> float:
-    """Median floor speed of the lower foot point, m/s."""
-    p = motion.world_positions()[:, foot_point_joints(motion.skeleton)]
-    lower = p[1:, :, 1].argmin(axis=1)
-    v = np.linalg.norm(np.diff(p[..., [0, 2]], axis=0), axis=-1) * motion.fps
-    return float(np.median(v[np.arange(len(v)), lower]))
 
 
 def measure(motion: Motion) -> np.ndarray:

@@ -10,7 +10,8 @@ from walknet.bvh import Motion
 from walknet.checkpoint import Checkpoint, default_checkpoint_path
 from walknet.features import BatchPoseDecoder, FeatureSpec, RootState, motion_to_raw
 from walknet.footlock import (ChainKinematics, FootLock, FootLockConfig, foot_point_joints,
-                              lock_weights, planted_heights, root_shift)
+                              lock_weights, planted_heights, root_shift,
+                              stance_speed)
 from walknet.synthetic import make_walk
 
 
@@ -59,15 +60,6 @@ def _decode(walk: Motion, raw: np.ndarray, lock: FootLock | None) -> Motion:
     return Motion(walk.skeleton, np.concatenate(rot), np.concatenate(trans), walk.fps)
 
 
-def _stance_speed(motion: Motion) -> float:
-    """Median floor speed of the lower foot point, m/s."""
-    points = foot_point_joints(motion.skeleton)
-    p = motion.world_positions()[:, points]
-    lower = p[1:, :, 1].argmin(axis=1)
-    v = np.linalg.norm(np.diff(p[..., [0, 2]], axis=0), axis=-1) * motion.fps
-    return float(np.median(v[np.arange(len(v)), lower]))
-
-
 def test_a_gliding_root_is_pulled_back_onto_the_planted_foot():
     walk = make_walk(seconds=4.0, speed=1.2)
     raw, _, _ = motion_to_raw(walk)
@@ -81,8 +73,8 @@ def test_a_gliding_root_is_pulled_back_onto_the_planted_foot():
     locked = _decode(walk, glide, FootLock(walk.skeleton, planted, walk.fps, 1))
 
     # The procedural walk itself lets its stance foot creep a little; the lock stops that too.
-    assert _stance_speed(skating) > 0.4 > 0.05 > _stance_speed(locked)
-    assert _stance_speed(locked) < _stance_speed(plain)
+    assert stance_speed(skating) > 0.4 > 0.05 > stance_speed(locked)
+    assert stance_speed(locked) < stance_speed(plain)
     slide = [motion_metrics(m.world_positions(), m.skeleton, m.fps).foot_slide_cm_s
              for m in (skating, locked)]
     assert slide[1] < 0.3 * slide[0]
@@ -116,8 +108,8 @@ def test_the_shipped_walk_keeps_its_stance_foot_planted_with_the_lock_and_glides
     for on in (True, False):
         gen = Generator(shipped, rng=1, config=GeneratorConfig(foot_lock=on))
         walks[on] = gen.generate(Descriptor(), 300).slice(60)
-    assert _stance_speed(walks[False]) > 0.2
-    assert _stance_speed(walks[True]) < 0.05
+    assert stance_speed(walks[False]) > 0.2
+    assert stance_speed(walks[True]) < 0.05
     slide = {on: motion_metrics(m.world_positions(), m.skeleton, m.fps).foot_slide_cm_s
              for on, m in walks.items()}
     assert slide[True] < 0.6 * slide[False]
@@ -132,7 +124,7 @@ def test_switching_the_lock_on_mid_walk_plants_the_feet_from_then_on(shipped):
     gen.set_foot_lock(True)
     planted = gen.generate(Descriptor(), 120)
     assert gen.foot_lock and gen.config.foot_lock
-    assert _stance_speed(gliding) > 0.2 > 0.05 > _stance_speed(planted)
+    assert stance_speed(gliding) > 0.2 > 0.05 > stance_speed(planted)
     gen.set_foot_lock(False)
     assert not gen.foot_lock
 
@@ -151,6 +143,6 @@ def test_smoothing_trades_a_little_glide_for_a_smooth_root(shipped):
 
     exact, smooth = walk(0.0), walk(0.05)
     assert _root_acceleration(smooth) < 0.6 * _root_acceleration(exact)
-    assert _stance_speed(exact) < _stance_speed(smooth)
+    assert stance_speed(exact) < stance_speed(smooth)
     with pytest.raises(ValueError, match="smoothing_s"):
         FootLockConfig(smoothing_s=0.01)

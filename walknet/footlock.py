@@ -161,6 +161,15 @@ class ChainKinematics:
         return np.stack([p[i] for i in self.joints], axis=1)
 
 
+def stance_speed(motion) -> float:
+    """Median floor speed, m/s, of the lower foot point of each frame (a :class:`Motion` on a
+    Y-up skeleton): about 0.01 for recorded walks, whose stance foot stays put."""
+    p = motion.world_positions()[:, foot_point_joints(motion.skeleton)]
+    lower = p[1:, :, 1].argmin(axis=1)
+    v = np.linalg.norm(np.diff(p[..., [0, 2]], axis=0), axis=-1) * motion.fps
+    return float(np.median(v[np.arange(len(v)), lower]))
+
+
 def planted_heights(heights: np.ndarray) -> np.ndarray:
     """(P,) each foot point's planted height: its lowest over a recorded window (T, P) of
     walking, where every point of a walk touches down at least once in 0.4 s."""

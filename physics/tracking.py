@@ -85,7 +85,10 @@ class TrackerConfig:
                    22 recorded Bandai walks every MPJPE is under 5 cm (worst 4.4) with a median
                    assist of 0.57 m g; 3 Hz left 4 of them over 5 cm (worst 8.4, elderly) for
                    0.56 m g, 5 Hz reaches a worst of 3.7 cm for 0.60 m g.
-    assist_vertical_hz: the same for the root's height.
+    assist_vertical_hz: the same for the root's height. 1: softer lets the legs carry more of
+                   the weight on recorded walks (22 Bandai walks at 0.25 Hz: median assist 0.43
+                   instead of 0.57 m g, worst MPJPE 4.5 cm) but lets generated walks sag and fall
+                   (21 generated conditions: 72 falls instead of 19; 45 at 0.5 Hz).
     assist_damping: the assist's damping ratio.
     fall_distance: mean joint deviation from the reference, metres, that counts as a fall.
     fall_height:   root below this fraction of its standing height counts as a fall.

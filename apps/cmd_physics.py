@@ -16,6 +16,8 @@ import sys
 import time
 from pathlib import Path
 
+from apps.cmd_model import add_sampling_options
+
 log = logging.getLogger("walknet.cli")
 
 DEFAULT_DATA = Path("../shared/data")
@@ -82,6 +84,7 @@ def register(subparsers) -> None:
     g.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
     g.add_argument("--clamp", action="store_true",
                    help="clamp out-of-range descriptor values instead of refusing them")
+    add_sampling_options(g)
     t.set_defaults(func=run_track)
 
 
@@ -184,6 +187,8 @@ def run_track(args) -> int:
                        total_wall_s=total_wall)
     if args.balance:
         doc["balance_solver"] = tracker.controller.stats.to_dict()
+    if args.generate:
+        doc["generator"] = reference.generator.config.to_dict()
     if args.json is not None:
         tmp = args.json.with_name(args.json.name + ".tmp")
         tmp.write_text(json.dumps(doc, indent=1))
@@ -223,7 +228,7 @@ def _reference(args):
                             "or more")
         return str(args.motion), motion, motion.skeleton, motion
 
-    from apps.cmd_model import parse_weights
+    from apps.cmd_model import generator_config, parse_weights
     from physics.tracking import GeneratorReference
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
     from walknet.descriptor import Descriptor
@@ -237,7 +242,7 @@ def _reference(args):
                       signature=parse_weights(args.signature, "signature"),
                       function=parse_weights(args.function, "function"))
     used = desc.validated(ck.table, clamp=args.clamp)
-    gen = Generator(ck, rng=args.seed)
+    gen = Generator(ck, rng=args.seed, config=generator_config(args))
     # No shape yet: if no shipped model fits, _model walks a separate agent to shape one.
     return f"generator:{path}", GeneratorReference(gen, used), gen.skeleton, None
 

@@ -61,9 +61,11 @@ def test_track_a_live_generator(tmp_path, capsys):
     model = tmp_path / "synthetic.xml"
     model.write_text(build_humanoid(shape.skeleton, reference=shape))
     doc = run_json(["--generate", "--seconds", "1", "--checkpoint", str(ckpt),
-                    "--model", str(model), "--assist", "--valence", "3"], tmp_path, capsys)
+                    "--model", str(model), "--assist", "--valence", "3", "--foot-lock"],
+                   tmp_path, capsys)
     assert doc["mode"] == "assist" and doc["frames"] == 31
     assert doc["source"].startswith("generator:")
+    assert doc["generator"]["foot_lock"] is True
 
 
 @pytest.mark.parametrize("args, message", [

@@ -47,7 +47,7 @@ import copy
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Protocol
 
 import mujoco
@@ -465,6 +465,23 @@ class Tracker:
     @property
     def skeleton(self) -> Skeleton:
         return self.layout.skeleton
+
+    def set_mode(self, mode: str) -> None:
+        """Switch between the "pd" and "assist" modes mid-run: the simulation goes on from its
+        present state (no reset onto the reference); the assist's servos are turned off or on.
+        Other modes keep state of their own, so changing to or from one needs a new Tracker."""
+        switchable = ("pd", "assist")
+        if mode == self.mode:
+            return
+        if mode not in switchable or self.mode not in switchable:
+            raise ValueError(f"set_mode switches between {switchable}; from {self.mode!r} to "
+                             f"{mode!r} needs a new Tracker")
+        self.model.actuator_gainprm[self.assist_actuators, 0] = 0.0
+        self.model.actuator_biasprm[self.assist_actuators, 2] = 0.0
+        self.data.ctrl[self.assist_actuators] = 0.0
+        self.config = replace(self.config, mode=mode)
+        self.mode = mode
+        self.controller = CONTROLLERS[mode](self)
 
     def set_servo_gains(self, scale: float) -> None:
         """Scale every hinge servo's kp by ``scale`` and kv by its square root (0: off)."""

@@ -51,6 +51,25 @@ def test_assist_tracks_a_walk_to_the_end_without_falling(model, walk):
     assert format_bvh(result.physics).count("\n") > walk.num_frames
 
 
+def test_the_assist_can_be_switched_mid_run_without_a_reset(model, walk):
+    tracker = Tracker(model, walk, TrackerConfig(mode="assist"))
+    for _ in range(10):
+        tracker.step()
+    assert tracker.assist_forces[-1] > 0.0
+    qpos = tracker.data.qpos.copy()
+    tracker.set_mode("pd")
+    assert tracker.mode == "pd" and tracker.config.mode == "pd"
+    np.testing.assert_array_equal(tracker.data.qpos, qpos)     # the state goes on as it was
+    tracker.step()
+    assert tracker.assist_forces[-1] == 0.0 and tracker.frame == 11 and tracker.falls == 0
+    tracker.set_mode("assist")
+    for _ in range(5):
+        tracker.step()
+    assert tracker.assist_forces[-1] > 0.0 and tracker.falls == 0
+    with pytest.raises(ValueError, match="new Tracker"):
+        tracker.set_mode("balance")
+
+
 def test_physics_removes_most_of_a_skating_walks_foot_sliding(model):
     skating = make_walk(seconds=3.0, step_amp=1.4, seed=3)  # strides too long: feet slide
     result = track_motion(model, skating, TrackerConfig(mode="assist"))

@@ -166,6 +166,13 @@ def test_physics_follows_its_toggles(checkpoint, physics):
     s.controls.physics, s.controls.assist = True, False
     s.step()
     assert s.agents[0].tracker.mode == "pd"
+    # Switching the assist keeps the same simulation going: no rebuild, no snap to the target.
+    tracker = s.agents[0].tracker
+    frames = tracker.frame
+    s.controls.assist = True
+    s.step()
+    assert s.agents[0].tracker is tracker and tracker.mode == "assist"
+    assert tracker.frame == frames + 1
 
 
 def test_the_foot_lock_toggle_reaches_the_generator_and_keeps_the_walk_in_place(checkpoint):

@@ -366,10 +366,15 @@ class Session:
         if self.tracker_factory is None and self.controls.physics:
             self.controls.physics = False  # no physics in this session: the toggle cannot hold
         if self.controls.assist != self._assist:
-            # The tracking mode is fixed when a Tracker is built: rebuild the simulated agents.
+            # Switched in place, so the figure goes on from where it is instead of snapping back
+            # onto the target; a tracker that cannot switch is rebuilt.
             self._assist = self.controls.assist
+            mode = "assist" if self._assist else "pd"
             for a in self.physical:
-                self._stop_physics(a)
+                try:
+                    a.tracker.set_mode(mode)
+                except (AttributeError, ValueError):
+                    self._stop_physics(a)
         want = self._wanted_physical()
         have = self.physical
         # A crowd is re-planned at most once a second so that one slow frame does not make

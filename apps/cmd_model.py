@@ -167,6 +167,17 @@ def generator_config(args):
     return GeneratorConfig(foot_lock=args.foot_lock, **kw)
 
 
+def requested_descriptor(args, table):
+    """The descriptor the generate flags ask for, validated against ``table`` (clamped with
+    --clamp), so a bad request fails before any work, with the field named."""
+    from walknet.descriptor import Descriptor
+
+    desc = Descriptor(direction=args.direction, valence=args.valence, arousal=args.arousal,
+                      signature=parse_weights(args.signature, "signature"),
+                      function=parse_weights(args.function, "function"))
+    return desc.validated(table, clamp=args.clamp)
+
+
 def parse_weights(text: str, what: str) -> dict[str, float]:
     """'a:0.5,b:0.5' or 'a' -> {'a': 0.5, 'b': 0.5}; a bare name weighs 1."""
     from apps.cli import UserError
@@ -193,18 +204,13 @@ def run_generate(args) -> int:
     from apps.cli import UserError
     from walknet.bvh import Motion, write_bvh
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
-    from walknet.descriptor import Descriptor
     from walknet.generator import Generator
 
     if not args.seconds > 0:
         raise UserError(f"--seconds must be positive, got {args.seconds}")
     path = args.checkpoint or default_checkpoint_path()
     ck = Checkpoint.load(path)
-    desc = Descriptor(direction=args.direction, valence=args.valence, arousal=args.arousal,
-                      signature=parse_weights(args.signature, "signature"),
-                      function=parse_weights(args.function, "function"))
-    # Validate once up front so a bad request fails before any work, with the field named.
-    used = desc.validated(ck.table, clamp=args.clamp)
+    used = requested_descriptor(args, ck.table)
     gen = Generator(ck, rng=args.seed, config=generator_config(args))
     frames = max(1, round(args.seconds * gen.fps))
     poses, path_rows = [], []

@@ -228,20 +228,16 @@ def _reference(args):
                             "or more")
         return str(args.motion), motion, motion.skeleton, motion
 
-    from apps.cmd_model import generator_config, parse_weights
+    from apps.cmd_model import generator_config, requested_descriptor
     from physics.tracking import GeneratorReference
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
-    from walknet.descriptor import Descriptor
     from walknet.generator import Generator
 
     path = args.checkpoint or default_checkpoint_path()
     if not Path(path).exists():
         raise UserError(f"no checkpoint at {path} (train one, or pass --checkpoint)")
     ck = Checkpoint.load(path)
-    desc = Descriptor(direction=args.direction, valence=args.valence, arousal=args.arousal,
-                      signature=parse_weights(args.signature, "signature"),
-                      function=parse_weights(args.function, "function"))
-    used = desc.validated(ck.table, clamp=args.clamp)
+    used = requested_descriptor(args, ck.table)
     gen = Generator(ck, rng=args.seed, config=generator_config(args))
     # No shape yet: if no shipped model fits, _model walks a separate agent to shape one.
     return f"generator:{path}", GeneratorReference(gen, used), gen.skeleton, None

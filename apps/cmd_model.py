@@ -12,8 +12,8 @@ _TRAIN_FLAGS = {  # option -> TrainConfig field, for the options a resumed run m
     "batch_size": "batch_size", "lr": "learning_rate", "final_lr": "final_learning_rate",
     "momentum": "momentum", "weight_decay": "weight_decay", "cd_k": "cd_k",
     "past_noise": "past_noise", "affect_jitter": "affect_jitter",
-    "balance_affect": "balance_affect", "seed": "seed",
-    "threads": "threads",
+    "balance_affect": "balance_affect", "rollout_steps": "rollout_steps",
+    "rollout_fraction": "rollout_fraction", "seed": "seed", "threads": "threads",
 }
 
 
@@ -21,7 +21,8 @@ _TRAIN_FLAGS = {  # option -> TrainConfig field, for the options a resumed run m
 # checks they agree with the dataclass).
 TRAIN_DEFAULTS = {"epochs": 3000, "batch_size": 100, "learning_rate": 1e-3, "momentum": 0.9,
                   "weight_decay": 2e-4, "cd_k": 1, "past_noise": 0.0, "affect_jitter": 0.0,
-                  "balance_affect": 0.0, "seed": 0, "threads": 1}
+                  "balance_affect": 0.0, "rollout_steps": 0, "rollout_fraction": 0.5, "seed": 0,
+                  "threads": 1}
 
 
 def register(subparsers) -> None:
@@ -56,6 +57,13 @@ def register(subparsers) -> None:
                    help="0..1: draw windows by (frames of their valence/arousal zone)^-B, so "
                         f"rare affect styles are seen as often as common ones at 1 "
                         f"(default {d.balance_affect:g})")
+    p.add_argument("--rollout-steps", type=int, default=None,
+                   help="R: condition part of each minibatch on R frames the model generated "
+                        f"itself, so it learns to recover from its own drift (default "
+                        f"{d.rollout_steps}: recorded pasts only)")
+    p.add_argument("--rollout-fraction", type=float, default=None,
+                   help="share of each minibatch's windows given such a past (default "
+                        f"{d.rollout_fraction:g})")
     p.add_argument("--seed", type=int, default=None, help=f"default {d.seed}")
     p.add_argument("--threads", type=int, default=None,
                    help=f"torch threads; the same seed and threads give the same weights "

@@ -178,6 +178,35 @@ def test_balanced_training_is_reproducible_and_validated(tmp_path):
             TrainConfig(balance_affect=bad)
 
 
+def test_rollout_pasts_come_from_the_same_take_and_never_cross_a_take_boundary():
+    data = synthetic_data()
+    r = 3
+    seq, z, ok = data.rollout_batch(np.arange(data.num_windows), r)
+    ends = data.current
+    assert seq.shape == (len(ends), data.n_past + r, data.spec.num_features)
+    # Every take's first r windows lack r earlier windows of their own take, the rest have them.
+    firsts = np.flatnonzero(np.diff(ends, prepend=-10) != 1)
+    assert len(firsts) == len(TAKES)
+    for f in firsts:
+        assert not ok[f:f + r].any() and ok[f + r]
+    i = int(np.flatnonzero(ok.numpy())[5])
+    e = ends[i]
+    assert np.array_equal(seq[i].numpy(), data.frames[e - r - data.n_past:e])
+    assert np.array_equal(z[i].numpy(), data.z[e - r:e])
+
+
+def test_rollout_training_is_reproducible_changes_the_weights_and_is_validated(tmp_path):
+    plain = train_tiny(tmp_path / "plain.safetensors", epochs=1, seed=5)
+    a = train_tiny(tmp_path / "a.safetensors", epochs=1, seed=5, rollout_steps=2)
+    b = train_tiny(tmp_path / "b.safetensors", epochs=1, seed=5, rollout_steps=2)
+    assert same_weights(a, b) and not same_weights(a, plain)
+    assert a.record["config"]["rollout_steps"] == 2
+    for bad in (dict(rollout_steps=-1), dict(rollout_steps=1.5), dict(rollout_fraction=0.0),
+                dict(rollout_fraction=1.5)):
+        with pytest.raises(ValueError, match="rollout"):
+            TrainConfig(**bad)
+
+
 def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     data = synthetic_data()
     config = TrainConfig(epochs=3, batch_size=50, learning_rate=1e-2, seed=2)

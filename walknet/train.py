@@ -58,6 +58,14 @@ class TrainConfig:
     frames and each valence-1 or valence-3 style under 1%, so the plain order (b = 0) teaches the
     context gating of those styles from a few hundred minibatch rows; b = 1 visits every zone
     equally, b = 0.5 in between.
+    ``rollout_steps`` (r > 0) trains on the model's own output, as a generator will feed it:
+    for a ``rollout_fraction`` of each minibatch's windows, the last r frames of the past are
+    replaced by what the model itself generates from the r frames before them (one sampled Gibbs
+    step and a mean-field pass, the generator's default), and the frame to model stays the
+    recorded one. This is Venkatraman et al.'s "data as demonstrator" (AAAI 2015) applied to the
+    conditioning: the model learns to steer a drifting past back to the data instead of
+    compounding its error, which past noise teaches only for isotropic, unstructured errors.
+    Windows too close to their take's start keep the recorded past.
     """
 
     epochs: int = 3000
@@ -72,6 +80,8 @@ class TrainConfig:
     past_noise: float = 0.0
     affect_jitter: float = 0.0
     balance_affect: float = 0.0
+    rollout_steps: int = 0
+    rollout_fraction: float = 0.5
     seed: int = 0
     threads: int = 1
 
@@ -95,6 +105,13 @@ class TrainConfig:
         if not (math.isfinite(self.balance_affect) and 0 <= self.balance_affect <= 1):
             raise ValueError(f"TrainConfig.balance_affect must be in [0, 1], got "
                              f"{self.balance_affect!r}")
+        if not isinstance(self.rollout_steps, int) or isinstance(self.rollout_steps, bool) \
+                or self.rollout_steps < 0:
+            raise ValueError(f"TrainConfig.rollout_steps must be an integer >= 0, got "
+                             f"{self.rollout_steps!r}")
+        if not (math.isfinite(self.rollout_fraction) and 0 < self.rollout_fraction <= 1):
+            raise ValueError(f"TrainConfig.rollout_fraction must be in (0, 1], got "
+                             f"{self.rollout_fraction!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -181,6 +198,34 @@ class TrainingData:
         past = self.frames[ends[:, None] + np.arange(-self.n_past, 0)[None]]
         return (torch.from_numpy(past.reshape(len(idx), -1)), torch.from_numpy(self.frames[ends]),
                 torch.from_numpy(self.z[ends]))
+
+    def rollout_batch(self, idx: np.ndarray, steps: int):
+        """Windows ``idx`` with ``steps`` frames more of recorded past: frames (B, n_past+steps, D)
+        ending just before each window's current frame, their descriptors (B, steps, K) for the
+        last ``steps`` of them, and which windows have that much past in their own take (B,)."""
+        ends = self.current[idx]
+        ok = self._run_lengths()[ends] > steps
+        # Windows without that much past read their own recorded window (unused by the caller).
+        starts = np.where(ok, ends - steps, ends)
+        last = len(self.frames) - 1
+        seq = self.frames[np.minimum(starts[:, None] + np.arange(-self.n_past, steps)[None], last)]
+        z = self.z[np.minimum(starts[:, None] + np.arange(steps)[None], last)]
+        return torch.from_numpy(seq), torch.from_numpy(z), torch.from_numpy(ok)
+
+    def _run_lengths(self) -> np.ndarray:
+        """(F,) how many consecutive window ends finish at each frame (0 where none does): a
+        window whose run is longer than r has r earlier windows in its own take, since a take
+        boundary breaks the run for n_past frames."""
+        if getattr(self, "_runs", None) is None:
+            is_end = np.zeros(len(self.frames), bool)
+            is_end[self.current] = True
+            runs = np.zeros(len(self.frames), np.int64)
+            run = 0
+            for f, e in enumerate(is_end):
+                run = run + 1 if e else 0
+                runs[f] = run
+            self._runs = runs
+        return self._runs
 
     def fingerprint(self) -> str:
         """A hash of the record and of every frame, descriptor and window position, to refuse
@@ -333,7 +378,10 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
                     idx = order[state.batch * bs:(state.batch + 1) * bs]
                     mid_update = True
                     try:
-                        err = _step(model, params, momenta, rng, *data.batch(idx), config, lr, mom,
+                        past, v, z = data.batch(idx)
+                        if config.rollout_steps:
+                            past = _rolled_past(model, rng, past, idx, data, config)
+                        err = _step(model, params, momenta, rng, past, v, z, config, lr, mom,
                                     affect)
                     except _Diverged as e:
                         _recover(e, rollback, params, momenta, rng, state, bar)
@@ -434,6 +482,29 @@ def _recover(e: "_Diverged", rollback, params, momenta, rng, state: _State, bar)
     log.warning("training diverged in epoch %d batch %d (%s): rolled back to batch %d of that "
                 "epoch with the learning rate halved (now x%g)", where[0] + 1, where[1], e, batch,
                 state.lr_scale)
+
+
+@torch.no_grad()
+def _rolled_past(model: FCRBM, rng, past: torch.Tensor, idx: np.ndarray, data: TrainingData,
+                 config: TrainConfig) -> torch.Tensor:
+    """``past`` (B, n_past*D) with the last ``rollout_steps`` frames of a ``rollout_fraction`` of
+    its rows generated by the model (see TrainConfig)."""
+    r, N = config.rollout_steps, data.n_past
+    seq, z, ok = data.rollout_batch(idx, r)
+    chosen = ok & (torch.rand(ok.shape, generator=rng) < config.rollout_fraction)
+    rows = torch.nonzero(chosen).flatten()
+    if len(rows) == 0:
+        return past
+    seq = seq[rows].clone()
+    for s in range(r):
+        c = model.conditioning(seq[:, s:s + N], z[rows, s])
+        ph = torch.sigmoid(model.hidden_input(seq[:, s + N - 1], c))
+        h = (torch.rand(ph.shape, generator=rng) < ph).to(seq.dtype)
+        v = model.visible_mean(h, c)
+        seq[:, s + N] = model.visible_mean(torch.sigmoid(model.hidden_input(v, c)), c)
+    past = past.clone()
+    past[rows] = seq[:, r:].reshape(len(rows), -1)
+    return past
 
 
 def _step(model: FCRBM, params, momenta, rng, past, v, z, config: TrainConfig, lr: float,

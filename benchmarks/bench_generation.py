@@ -330,7 +330,7 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     train_w = quality_windows(ck, corpus, args.windows, rng)
     unseen = unseen_windows(ck, corpus, args.data, args.windows, rng)
-    ranges = DataRanges.from_corpus(corpus)
+    ranges = DataRanges.from_corpus(corpus, spec=ck.spec)
     last = lambda w: float(np.mean((w[0][:, -1] - w[1]) ** 2))  # noqa: E731
     say(f"   one-step error: mean squared error per feature (normalised) on {len(train_w[0])} "
         f"training windows and {0 if unseen is None else len(unseen[0])} windows of "

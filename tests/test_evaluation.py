@@ -11,7 +11,7 @@ import torch
 
 from apps.cli import main
 from walknet.bvh import write_bvh
-from walknet.checkpoint import Checkpoint
+from walknet.checkpoint import Checkpoint, CheckpointMismatch
 from walknet.corpus import Corpus
 from walknet.descriptor import Descriptor
 from walknet.evaluation import (CLASSIFIER_FEATURES, FEATURES, ZONES, DataRanges, EvalConfig,
@@ -242,12 +242,21 @@ def test_stability_catches_runaways_and_out_of_range_drift(tiny, corpus):
     assert row["reseeds"] == 0 and row["out_of_range_fraction"] == 1.0 and not row["passed"]
 
 
-def test_data_ranges_hold_the_recorded_takes(corpus):
+def test_data_ranges_hold_the_recorded_takes_relative_to_the_mean_pose(corpus):
     ranges = DataRanges.from_corpus(corpus, window_s=1.0)
-    raw = np.concatenate([t.raw for t in corpus.takes])[:, ranges.index]
+    raw = np.concatenate([corpus.spec.relative(t.raw) for t in corpus.takes])[:, ranges.index]
     assert np.all(raw >= ranges.lo) and np.all(raw <= ranges.hi)
     assert ranges.liveliness_p5 > 0.01  # recorded walks move their joints
     assert "root.height" in [ranges.raw_columns[i] for i in ranges.index]
+
+
+def test_ranges_measured_from_another_reference_pose_are_refused(tiny, corpus):
+    _, ck = tiny
+    ranges = DataRanges.from_corpus(corpus, window_s=1.0)
+    turned = np.roll(ranges.reference, 1, axis=1)  # other unit quaternions
+    moved = DataRanges(**{**ranges.__dict__, "reference": turned})
+    with pytest.raises(CheckpointMismatch, match="reference pose"):
+        check_stability(ck, moved, StabilityConfig(minutes=0.01, window_s=1.0), [Descriptor()])
 
 
 def test_config_refuses_walks_too_short_for_a_clip():

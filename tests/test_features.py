@@ -291,6 +291,53 @@ def test_feature_spec_survives_json():
     assert np.array_equal(again.encode(raws[2]), spec.encode(raws[2]))
 
 
+def near_pi_takes():
+    """Three walks whose left elbow swings about 180 degrees, starting on either side of pi, so
+    their continuous exponential maps take different branches."""
+    raws, cols = [], None
+    for seed, phase in ((0, 0.0), (1, np.pi), (2, 0.5 * np.pi)):
+        m = make_walk(seconds=2.0, seed=seed)
+        j = m.skeleton.index("LowerArm_L")
+        t = np.arange(m.num_frames) / m.fps
+        m.rotations[:, j] = Rotation.from_euler("z", (np.pi + 0.3 * np.sin(6 * t + phase))[:, None]).as_quat()
+        raw, _, cols = motion_to_raw(m)
+        raws.append(raw)
+    return raws, cols
+
+
+def test_rotations_are_modelled_relative_to_their_mean_so_a_joint_near_pi_is_unimodal():
+    raws, cols = near_pi_takes()
+    z = col(cols, "LowerArm_L.rot_z")
+    absolute = np.concatenate(raws)[:, z]
+    assert absolute.min() < -2.5 and absolute.max() > 2.5  # both branches of pi
+    spec = FeatureSpec.fit(raws, synthetic_skeleton(), cols, 30.0)
+    rel = np.concatenate([spec.relative(r) for r in raws])[:, z]
+    assert np.abs(rel).max() < 0.31 and rel.std() < 0.25
+    # decode gives back the same rotations (scipy's branch, not the take's)
+    back = spec.decode(spec.encode(raws[1]))
+    for g in (z - 2, col(cols, "UpperLeg_R.rot_x"), col(cols, "root.rot_x")):
+        diff = Rotation.from_rotvec(back[:, g:g + 3]).inv() * Rotation.from_rotvec(raws[1][:, g:g + 3])
+        assert diff.magnitude().max() < 1e-9
+    other = [i for i, c in enumerate(cols) if ".rot_" not in c]
+    assert np.abs(back[:, other] - raws[1][:, other]).max() < 1e-9
+
+
+def test_absolute_specs_and_their_fingerprints_stay_apart():
+    from walknet.checkpoint import feature_fingerprint
+
+    raws, cols = near_pi_takes()
+    plain = FeatureSpec.fit(raws, synthetic_skeleton(), cols, 30.0, relative=False)
+    assert plain.reference is None and "reference" not in plain.to_dict()
+    assert np.allclose(plain.encode(raws[0]), (raws[0][:, plain.keep] - plain.mean) / plain.std)
+    rel = FeatureSpec.fit(raws, synthetic_skeleton(), cols, 30.0)
+    again = FeatureSpec.from_dict(json.loads(json.dumps(rel.to_dict())))
+    assert np.array_equal(again.encode(raws[2]), rel.encode(raws[2]))
+    assert feature_fingerprint(again) == feature_fingerprint(rel) != feature_fingerprint(plain)
+    with pytest.raises(ValueError, match="reference"):
+        FeatureSpec(rel.skeleton, rel.fps, rel.columns, rel.keep, rel.fill, rel.mean, rel.std,
+                    rel.reference[:-1])
+
+
 def test_feature_spec_refuses_bad_input():
     raws, cols, spec = fitted()
     with pytest.raises(ValueError, match="columns"):

@@ -50,8 +50,11 @@ def feature_fingerprint(spec: FeatureSpec) -> str:
     """A short hash of the feature layout (columns, which are kept, frame rate): two specs with the
     same fingerprint produce vectors whose entries mean the same thing."""
     h = hashlib.sha1()
-    h.update(json.dumps([list(spec.columns), np.asarray(spec.keep, bool).tolist(),
-                         round(float(spec.fps), 6)]).encode())
+    layout = [list(spec.columns), np.asarray(spec.keep, bool).tolist(), round(float(spec.fps), 6)]
+    if spec.reference is not None:
+        # Rotations relative to another reference are other numbers for the same pose.
+        layout.append(np.round(spec.reference, 6).tolist())
+    h.update(json.dumps(layout).encode())
     return h.hexdigest()[:16]
 
 

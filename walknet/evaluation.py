@@ -644,12 +644,13 @@ class StabilityConfig:
 
 @dataclass
 class DataRanges:
-    """The recorded corpus's per-column range and liveliness, what a rollout must stay within.
+    """The recorded corpus's per-column range and liveliness, what a rollout must stay within,
+    with rotations relative to the feature spec's reference (``FeatureSpec.relative``).
 
     columns: raw column names checked; index: their positions in the raw layout; lo, hi: (C,).
     lively: indices (into the raw layout) of the body-joint rotation columns.
     liveliness_p5, liveliness_median: the 5th percentile and the median of the data's window
-    liveliness (radians).
+    liveliness (radians). reference: the spec's reference rotations they are relative to.
     """
 
     raw_columns: list[str]
@@ -660,13 +661,17 @@ class DataRanges:
     liveliness_p5: float
     liveliness_median: float
     window_s: float
+    reference: np.ndarray | None = None
 
     @classmethod
-    def from_corpus(cls, corpus, window_s: float = 2.0) -> "DataRanges":
-        cols = list(corpus.spec.columns)
+    def from_corpus(cls, corpus, window_s: float = 2.0, spec=None) -> "DataRanges":
+        """spec: the FeatureSpec whose reference pose the rotations are measured from (default
+        the corpus's own; pass the checkpoint's to check a checkpoint)."""
+        spec = spec or corpus.spec
+        cols = list(spec.columns)
         # Columns constant over the data (joints that never turn) carry no range to leave: the
         # generator writes back their fitted value.
-        varies = corpus.spec.keep
+        varies = spec.keep
         rot = [c.endswith(("rot_x", "rot_y", "rot_z")) for c in cols]
         index = np.array([i for i, c in enumerate(cols)
                           if varies[i] and (rot[i] or c == "root.height")], dtype=int)
@@ -674,7 +679,8 @@ class DataRanges:
                            if varies[i] and rot[i] and not c.startswith("root.")], dtype=int)
         if len(index) == 0 or len(lively) == 0:
             raise ValueError("the corpus has no joint rotation that varies: no ranges to check")
-        raws = [t.raw for t in corpus.takes]
+        # Rotations relative to the mean pose: a take's absolute maps near pi use either branch.
+        raws = [spec.relative(t.raw) for t in corpus.takes]
         data = np.concatenate(raws)
         n = max(2, int(round(window_s * corpus.fps)))
         live = [window_liveliness(r[None, a:a + n, lively])[0]
@@ -683,7 +689,8 @@ class DataRanges:
             raise ValueError(f"no take of the corpus is {window_s:g} s long: cannot measure the "
                              "data's liveliness")
         return cls(cols, index, data[:, index].min(0), data[:, index].max(0), lively,
-                   float(np.percentile(live, 5)), float(np.median(live)), window_s)
+                   float(np.percentile(live, 5)), float(np.median(live)), window_s,
+                   spec.reference)
 
 
 def window_liveliness(raw: np.ndarray) -> np.ndarray:
@@ -716,6 +723,11 @@ def check_stability(checkpoint, ranges: DataRanges, config: StabilityConfig = St
     if list(ck.spec.columns) != list(ranges.raw_columns):
         raise CheckpointMismatch("the data ranges come from a corpus with another feature layout "
                                  "than the checkpoint's")
+    a, b = ck.spec.reference, ranges.reference
+    if (a is None) != (b is None) or (a is not None and not np.allclose(a, b, atol=1e-6)):
+        raise CheckpointMismatch("the data ranges measure rotations from another reference pose "
+                                 "than the checkpoint's: build them with "
+                                 "DataRanges.from_corpus(corpus, spec=checkpoint.spec)")
     corners = list(corners) if corners is not None else descriptor_corners(ck.table)
     n = len(corners)
     gen = BatchGenerator(ck, n, rng=rng, config=generator_config)
@@ -741,7 +753,7 @@ def check_stability(checkpoint, ranges: DataRanges, config: StabilityConfig = St
             finite = np.all(np.isfinite(x), axis=1) & np.array(
                 [np.all(np.isfinite(p.translations)) for p in poses])
             nonfinite += ~finite
-            raw = ck.spec.decode(np.where(np.isfinite(x), x, 0.0))
+            raw = ck.spec.relative(ck.spec.decode(np.where(np.isfinite(x), x, 0.0)))
             vals = raw[:, ranges.index]
             excess = np.maximum(lo - vals, vals - hi) / np.where(span > 0, span, 1.0)
             worst = np.maximum(worst, excess.max(axis=1) + config.range_margin)
@@ -871,7 +883,8 @@ def evaluate(checkpoint, corpus, config: EvalConfig = EvalConfig(),
         checks.append(Check("recognisability", "held-out versus generated rates", None,
                             "fewer than two recorded takes to train and test on"))
     if stability is not None:
-        checks.append(check_stability(ck, DataRanges.from_corpus(corpus, stability.window_s),
+        checks.append(check_stability(ck, DataRanges.from_corpus(corpus, stability.window_s,
+                                                                 spec=ck.spec),
                                       stability, generator_config=generator_config,
                                       rng=config.rng, progress=progress))
     gcfg = generator_config.to_dict() if generator_config is not None else "GeneratorConfig()"

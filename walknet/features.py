@@ -89,6 +89,32 @@ def heading_from_hips(lr_world: np.ndarray) -> np.ndarray:
     return np.arctan2(lr_world[:, 2], -lr_world[:, 0])
 
 
+def rotation_groups(columns: Sequence[str]) -> np.ndarray:
+    """(G,) the index of each rotation triple's ``rot_x`` column in a raw layout."""
+    return np.array([i for i, c in enumerate(columns) if c.endswith(".rot_x")], dtype=int)
+
+
+def compose_rotations(raw: np.ndarray, groups: np.ndarray, reference: np.ndarray,
+                      inverse: bool) -> np.ndarray:
+    """Raw frames (..., D_raw) with each rotation triple g (exponential map of R) replaced by
+    that of ``reference[g]^-1 R`` (inverse) or ``reference[g] R``; other columns unchanged.
+
+    groups: (G,) first column of each triple; reference: (G, 4) quaternions (x, y, z, w).
+    """
+    raw = np.asarray(raw, dtype=float)
+    out = raw.copy()
+    if len(groups) == 0 or raw.size == 0:
+        return out
+    cols = (groups[:, None] + np.arange(3)[None]).reshape(-1)
+    v = raw[..., cols].reshape(-1, len(groups), 3)
+    ref = Rotation.from_quat(np.tile(reference, (v.shape[0], 1)))
+    if inverse:
+        ref = ref.inv()
+    r = ref * Rotation.from_rotvec(v.reshape(-1, 3))
+    out[..., cols] = r.as_rotvec().reshape(raw.shape[:-1] + (len(cols),))
+    return out
+
+
 def continuous_expmap(quats: np.ndarray) -> np.ndarray:
     """Exponential maps (T, N, 3) of unit quaternions (T, N, 4) without 2*pi flips over time.
 
@@ -432,8 +458,19 @@ class FeatureSpec:
 
     skeleton, fps, columns: the raw layout (D_raw columns).
     keep:  (D_raw,) bool, False for columns constant over the fitted takes.
-    fill:  (D_raw,) the fitted mean of every raw column; ``decode`` puts it in removed columns.
+    fill:  (D_raw,) the fitted mean of every (relative) raw column; ``decode`` puts it in removed
+           columns.
     mean, std: (D,) statistics of the kept columns.
+    reference: (G, 4) quaternions (x, y, z, w), one per rotation triple of the raw layout in
+           column order (the levelled root first), or None. The model sees each rotation R as
+           the exponential map of ``reference^-1 R`` (see :meth:`relative`): the rotation away
+           from the fitted takes' mean orientation of that joint. Bandai's rest pose (all
+           channels zero) has the thighs turned about 180 degrees from standing, so their
+           absolute exponential maps sit at |r| = 2.6-3.7 rad, where a map flips to the other
+           side of pi: the thighs' rot_z and rot_x columns spread 2.45 and 1.82 rad (std) over
+           two branches, a bimodal target no Gaussian visible unit fits, and the generator's
+           hips left the data's range first. Relative to the mean every joint stays within
+           about 1.5 rad. None: the absolute maps themselves (checkpoints written before this).
     """
 
     skeleton: Skeleton
@@ -443,12 +480,20 @@ class FeatureSpec:
     fill: np.ndarray
     mean: np.ndarray
     std: np.ndarray
+    reference: np.ndarray | None = None
 
     def __post_init__(self):
         self.keep = np.asarray(self.keep, dtype=bool)
         self.fill = np.asarray(self.fill, dtype=float)
         self.mean = np.asarray(self.mean, dtype=float)
         self.std = np.asarray(self.std, dtype=float)
+        self._groups = rotation_groups(self.columns)
+        if self.reference is not None:
+            ref = np.asarray(self.reference, dtype=float)
+            if ref.shape != (len(self._groups), 4) or not np.all(np.isfinite(ref)):
+                raise ValueError(f"reference must be ({len(self._groups)}, 4) finite "
+                                 f"quaternions, one per rotation triple, got shape {ref.shape}")
+            self.reference = ref / np.linalg.norm(ref, axis=1, keepdims=True)
         D_raw = len(self.columns)
         if self.keep.shape != (D_raw,) or self.fill.shape != (D_raw,):
             raise ValueError(f"keep and fill must have one entry per column ({D_raw}), got "
@@ -462,9 +507,10 @@ class FeatureSpec:
 
     @classmethod
     def fit(cls, raws: list[np.ndarray], skeleton: Skeleton, columns: list[str], fps: float,
-            tol: float = 1e-6) -> "FeatureSpec":
+            tol: float = 1e-6, relative: bool = True) -> "FeatureSpec":
         """Statistics over all frames of ``raws``; columns whose std is below ``tol`` (metres,
-        radians, per second) are removed and remembered by their mean."""
+        radians, per second) are removed and remembered by their mean. ``relative``: rotations
+        are taken relative to their mean orientation over the takes (see ``reference``)."""
         if not raws:
             raise ValueError("FeatureSpec.fit needs at least one take")
         widths = {np.shape(r)[-1] for r in raws}
@@ -473,13 +519,20 @@ class FeatureSpec:
         data = np.concatenate([np.asarray(r, dtype=float) for r in raws])
         if not np.all(np.isfinite(data)):
             raise ValueError("FeatureSpec.fit: the takes have NaN or infinite values")
+        reference = None
+        if relative:
+            groups = rotation_groups(columns)
+            reference = np.stack([Rotation.from_rotvec(data[:, g:g + 3]).mean().as_quat()
+                                  for g in groups]) if len(groups) else np.zeros((0, 4))
+            data = compose_rotations(data, groups, reference, inverse=True)
         mean = data.mean(0)
         std = data.std(0)
         keep = std >= tol
         if not keep.any():
             raise ValueError("FeatureSpec.fit: every column is constant over the takes")
         log.debug("features: %d of %d raw columns kept", keep.sum(), len(columns))
-        return cls(skeleton, float(fps), list(columns), keep, mean, mean[keep], std[keep])
+        return cls(skeleton, float(fps), list(columns), keep, mean, mean[keep], std[keep],
+                   reference)
 
     @property
     def num_features(self) -> int:
@@ -497,10 +550,12 @@ class FeatureSpec:
                              f"got shape {raw.shape}")
         if not np.all(np.isfinite(raw)):
             raise ValueError("encode: raw frames have NaN or infinite values")
-        return (raw[..., self.keep] - self.mean) / self.std
+        return (self.relative(raw)[..., self.keep] - self.mean) / self.std
 
     def decode(self, x: np.ndarray) -> np.ndarray:
-        """Raw frames (..., D_raw) of normalised features (..., D); removed columns get ``fill``."""
+        """Raw frames (..., D_raw) of normalised features (..., D); removed columns get ``fill``.
+        Rotations come back as scipy's exponential maps (norm at most pi): the same rotations
+        as the encoded frames, not necessarily the same branch as a take's continuous maps."""
         x = np.asarray(x, dtype=float)
         if x.shape[-1:] != (self.num_features,):
             raise ValueError(f"decode expects {self.num_features} features, got shape {x.shape}")
@@ -508,18 +563,35 @@ class FeatureSpec:
             raise ValueError("decode: features have NaN or infinite values")
         raw = np.broadcast_to(self.fill, x.shape[:-1] + self.fill.shape).copy()
         raw[..., self.keep] = x * self.std + self.mean
-        return raw
+        return self.absolute(raw)
+
+    def relative(self, raw: np.ndarray) -> np.ndarray:
+        """Raw frames (..., D_raw) with every rotation triple as the exponential map of
+        ``reference^-1 R`` (unchanged when there is no reference): the space the statistics,
+        the model and range checks work in (radians away from the mean pose)."""
+        if self.reference is None:
+            return np.asarray(raw, dtype=float)
+        return compose_rotations(raw, self._groups, self.reference, inverse=True)
+
+    def absolute(self, rel: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`relative`."""
+        if self.reference is None:
+            return np.asarray(rel, dtype=float)
+        return compose_rotations(rel, self._groups, self.reference, inverse=False)
 
     def to_dict(self) -> dict:
-        return {"skeleton": self.skeleton.to_dict(), "fps": self.fps, "columns": list(self.columns),
-                "keep": self.keep.tolist(), "fill": self.fill.tolist(),
-                "mean": self.mean.tolist(), "std": self.std.tolist()}
+        d = {"skeleton": self.skeleton.to_dict(), "fps": self.fps, "columns": list(self.columns),
+             "keep": self.keep.tolist(), "fill": self.fill.tolist(),
+             "mean": self.mean.tolist(), "std": self.std.tolist()}
+        if self.reference is not None:
+            d["reference"] = self.reference.tolist()
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "FeatureSpec":
         try:
             spec = cls(Skeleton.from_dict(d["skeleton"]), float(d["fps"]), list(d["columns"]),
-                       d["keep"], d["fill"], d["mean"], d["std"])
+                       d["keep"], d["fill"], d["mean"], d["std"], d.get("reference"))
         except KeyError as e:
             raise ValueError(f"feature spec is missing {e}") from None
         if spec.columns != raw_columns(spec.skeleton):

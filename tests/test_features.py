@@ -322,6 +322,31 @@ def test_rotations_are_modelled_relative_to_their_mean_so_a_joint_near_pi_is_uni
     assert np.abs(back[:, other] - raws[1][:, other]).max() < 1e-9
 
 
+def test_composing_with_the_reference_agrees_with_scipy_including_tiny_and_near_pi_angles():
+    from walknet.features import compose_rotations
+
+    rng = np.random.default_rng(0)
+    axes = rng.normal(size=(400, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0, np.pi, 300), [0.0, 1e-9, 1e-5, 1e-3],
+                             np.pi - np.array([1e-9, 1e-6, 1e-3]), rng.uniform(np.pi, 4, 93)])
+    raw = np.concatenate([(angles[:, None] * axes).reshape(200, 6), rng.normal(size=(200, 1))], 1)
+    ref = Rotation.random(2, random_state=1).as_quat()
+    groups = np.array([0, 3])
+    for inverse in (True, False):
+        got = compose_rotations(raw, groups, ref, inverse)
+        assert np.array_equal(got[:, 6], raw[:, 6])
+        for k, g in enumerate(groups):
+            r = Rotation.from_quat(ref[k])
+            want = (r.inv() if inverse else r) * Rotation.from_rotvec(raw[:, g:g + 3])
+            assert np.all(np.linalg.norm(got[:, g:g + 3], axis=1) <= np.pi + 1e-12)
+            err = (Rotation.from_rotvec(got[:, g:g + 3]) * want.inv()).magnitude()
+            assert err.max() < 1e-9
+    assert np.abs(compose_rotations(compose_rotations(raw, groups, ref, True), groups, ref, False)
+                  [:, :6] - Rotation.from_rotvec(raw[:, :6].reshape(-1, 3)).as_rotvec()
+                  .reshape(200, 6)).max() < 1e-9
+
+
 def test_absolute_specs_and_their_fingerprints_stay_apart():
     from walknet.checkpoint import feature_fingerprint
 

@@ -102,19 +102,27 @@ def compose_rotations(raw: np.ndarray, groups: np.ndarray, reference: np.ndarray
 
     groups: (G,) first column of each triple; reference: (G, 4) quaternions (x, y, z, w).
     Written out in numpy rather than with scipy's Rotation because a generator decodes every
-    agent's frame with it: 30 times faster for a thousand agents (1 ms against 33), the same
-    numbers to 1e-12 (a test checks them against scipy).
+    agent's frame with it: for a thousand agents about 1 ms against scipy's 33, the same numbers
+    to 1e-9 (a test checks them against scipy).
     """
-    raw = np.asarray(raw, dtype=float)
-    out = raw.copy()
-    if len(groups) == 0 or raw.size == 0:
-        return out
-    cols = (groups[:, None] + np.arange(3)[None]).reshape(-1)
-    v = raw[..., cols].reshape(raw.shape[:-1] + (len(groups), 3))
     ref = np.asarray(reference, dtype=float)
     if inverse:
         ref = ref * np.array([-1.0, -1.0, -1.0, 1.0])
-    q = _quat_mul(ref, _quat_from_rotvec(v))
+    return _compose(raw, _triple_columns(groups), _left_product_matrices(ref))
+
+
+def _triple_columns(groups: np.ndarray) -> np.ndarray:
+    return (np.asarray(groups, dtype=int)[:, None] + np.arange(3)[None]).reshape(-1)
+
+
+def _compose(raw: np.ndarray, cols: np.ndarray, left: np.ndarray) -> np.ndarray:
+    """compose_rotations with the triples' columns and the reference's product matrices given."""
+    raw = np.asarray(raw, dtype=float)
+    out = raw.copy()
+    if len(cols) == 0 or raw.size == 0:
+        return out
+    v = raw[..., cols].reshape(raw.shape[:-1] + (len(cols) // 3, 3))
+    q = np.einsum("gij,...gj->...gi", left, _quat_from_rotvec(v))
     out[..., cols] = _rotvec_from_quat(q).reshape(raw.shape[:-1] + (len(cols),))
     return out
 
@@ -122,33 +130,25 @@ def compose_rotations(raw: np.ndarray, groups: np.ndarray, reference: np.ndarray
 def _quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     """(..., 4) unit quaternions (x, y, z, w) of exponential maps (..., 3)."""
     angle = np.linalg.norm(v, axis=-1, keepdims=True)
-    small = angle < 1e-4
-    safe = np.where(small, 1.0, angle)
-    # sin(angle / 2) / angle, with its Taylor series where the division would lose digits.
-    scale = np.where(small, 0.5 - angle ** 2 / 48.0, np.sin(0.5 * safe) / safe)
-    return np.concatenate([v * scale, np.cos(0.5 * angle)], axis=-1)
+    # sin(angle / 2) / angle = sinc(angle / 2 pi) / 2, exact at 0 (numpy's sinc is sin(pi x) / pi x).
+    return np.concatenate([v * (0.5 * np.sinc(angle / (2 * np.pi))), np.cos(0.5 * angle)], axis=-1)
 
 
 def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
     """(..., 3) exponential maps with norm in [0, pi] of unit quaternions (..., 4)."""
     q = np.where(q[..., 3:] < 0, -q, q)
     xyz = q[..., :3]
-    s = np.linalg.norm(xyz, axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., 3:])
-    small = s < 1e-6
-    # angle / sin(angle / 2), whose limit at 0 is 2 / w (w = cos(angle / 2) -> 1).
-    scale = np.where(small, 2.0 / q[..., 3:] + angle ** 2 / 12.0, angle / np.where(small, 1.0, s))
-    return xyz * scale
+    angle = 2.0 * np.arctan2(np.linalg.norm(xyz, axis=-1, keepdims=True), q[..., 3:])
+    # angle / sin(angle / 2) = 2 / sinc(angle / 2 pi); the angle is at most pi, so sinc >= 2 / pi.
+    return xyz * (2.0 / np.sinc(angle / (2 * np.pi)))
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products a b of quaternions (x, y, z, w), broadcasting."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+def _left_product_matrices(a: np.ndarray) -> np.ndarray:
+    """(G, 4, 4) matrices L with L[g] @ b = a[g] b (Hamilton product, quaternions (x, y, z, w)):
+    composing with a fixed rotation is linear in the other quaternion."""
+    x, y, z, w = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    return np.stack([np.stack([w, -z, y, x], -1), np.stack([z, w, -x, y], -1),
+                     np.stack([-y, x, w, z], -1), np.stack([-x, -y, -z, w], -1)], axis=1)
 
 
 def continuous_expmap(quats: np.ndarray) -> np.ndarray:
@@ -530,6 +530,10 @@ class FeatureSpec:
                 raise ValueError(f"reference must be ({len(self._groups)}, 4) finite "
                                  f"quaternions, one per rotation triple, got shape {ref.shape}")
             self.reference = ref / np.linalg.norm(ref, axis=1, keepdims=True)
+            self._cols = _triple_columns(self._groups)
+            self._to_relative = _left_product_matrices(self.reference
+                                                       * np.array([-1.0, -1.0, -1.0, 1.0]))
+            self._to_absolute = _left_product_matrices(self.reference)
         D_raw = len(self.columns)
         if self.keep.shape != (D_raw,) or self.fill.shape != (D_raw,):
             raise ValueError(f"keep and fill must have one entry per column ({D_raw}), got "
@@ -607,13 +611,13 @@ class FeatureSpec:
         the model and range checks work in (radians away from the mean pose)."""
         if self.reference is None:
             return np.asarray(raw, dtype=float)
-        return compose_rotations(raw, self._groups, self.reference, inverse=True)
+        return _compose(raw, self._cols, self._to_relative)
 
     def absolute(self, rel: np.ndarray) -> np.ndarray:
         """The inverse of :meth:`relative`."""
         if self.reference is None:
             return np.asarray(rel, dtype=float)
-        return compose_rotations(rel, self._groups, self.reference, inverse=False)
+        return _compose(rel, self._cols, self._to_absolute)
 
     def to_dict(self) -> dict:
         d = {"skeleton": self.skeleton.to_dict(), "fps": self.fps, "columns": list(self.columns),

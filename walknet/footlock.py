@@ -25,13 +25,13 @@ products), about 0.1 ms per frame for one agent. ``GeneratorConfig(foot_lock=Tru
 The trade-off, measured on the shipped model's neutral walk (20 s; physics in assist mode):
 
     lock                  kinematic slide  stance foot  root accel RMS  assist   physics slide
-    off                   40 cm/s          0.37 m/s     2.7 m/s^2       0.76 mg  11.0 cm/s
-    on                    15               0.04         16.4            1.51      8.6
-    on, smoothing 0.05 s  29               0.25         7.0             0.88     10.1
+    off                   23 cm/s          0.20 m/s     2.7 m/s^2       0.72 mg  8.9 cm/s
+    on                     6               0.03         11.4            1.18     8.0
+    on, smoothing 0.05 s  15               0.14         4.9             0.79     8.9
 
 (recorded Bandai walks: stance foot 0.013 m/s, root acceleration 3.3 m/s^2.) The generated legs
 jitter from frame to frame (the sampled hidden units; foot acceleration relative to the root
-30 m/s^2 RMS against 14 recorded), so a root pinned to the stance foot jerks with them;
+30 m/s^2 RMS against 14 recorded on the earlier checkpoint), so a root pinned to the stance foot jerks with them;
 ``smoothing_s`` passes the correction through a critically damped follower instead, which keeps
 the root smooth but lets most of the glide back. Hence off by default: a kinematic export that
 must not slide turns it on, a physics tracker is better fed the smooth path.

@@ -50,8 +50,9 @@ class GeneratorConfig:
     """Sampling settings.
 
     n_gibbs:       sampled Gibbs iterations per frame before the final mean-field pass. 1 by
-                   choice: on the shipped model 0, 1 and 3 give the same speed, cadence and turning
-                   over 20 s walks (0 slides its feet a little less), and 1 is the fewest that
+                   choice: more iterations only raise the one-step error on unseen takes (on the
+                   shipped model 0.53 at 0, 0.62 at 1, 0.77 at 100; corner rollouts alike at every
+                   setting, ``benchmarks/results/generation.txt``), and 1 is the fewest that
                    still samples the hidden units, so that different seeds give different walks
                    and a crowd does not move in lockstep; each iteration costs two small matrix
                    products.
@@ -64,11 +65,11 @@ class GeneratorConfig:
                    a per-feature bound near 8 would re-seed 1.8% of real frames.
     foot_lock:     shift the root so a planted foot stays put (:mod:`walknet.footlock`). Off by
                    default: on the shipped model it cuts a neutral walk's kinematic foot sliding
-                   from 40 to 15 cm/s, but the root then inherits the legs' frame-to-frame
-                   jitter (planar acceleration 16 m/s^2 RMS against 2.7 without and 3.3 in
-                   recorded walks), and a physics tracker following it needs twice the assist
-                   (1.5 against 0.76 m g). Off: the root path is the integral of the model's
-                   predicted velocities.
+                   from 23 to 6 cm/s, but the root then inherits the legs' frame-to-frame
+                   jitter (planar acceleration 11.4 m/s^2 RMS against 2.7 without and 3.3 in
+                   recorded walks), and a physics tracker following it needs 1.6 times the
+                   assist (1.18 against 0.72 m g). Off: the root path is the integral of the
+                   model's predicted velocities.
     lock:          the foot lock's thresholds.
     """
 

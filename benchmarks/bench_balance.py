@@ -18,8 +18,8 @@ real-time factor, plus a push test (``--push N``: N newtons for 0.2 s on the pel
 side and from behind, 1 s into the take).
 
 With ``--generated`` it tracks walks of the shipped checkpoint
-(``walknet/data/default.safetensors``) in balance mode and prints the same columns plus the
-generator's re-seeds: ``--seconds`` of the default descriptor, of the corners of the labels'
+(``walknet/data/default.safetensors``, or ``--checkpoint``) in balance mode (``--mode`` picks
+another) and prints the same columns plus the generator's re-seeds: ``--seconds`` of the default descriptor, of the corners of the labels'
 training range (valence and arousal 1 and 3), of the corners of the whole descriptor space
 (valence and arousal in {0, 4}, direction in {-1, 0, 1}; walk and run), of each signature, and
 one affect transition. The generator runs first and its whole walk is the reference, as for a
@@ -281,43 +281,47 @@ class _Scripted:
         return self.generator.step(d)
 
 
-def run_generated(seconds: float, stream: bool, rate: dict | None) -> None:
-    """Balance mode on the default checkpoint's walks (see the module docstring)."""
+def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "balance",
+                  checkpoint: Path | None = None) -> None:
+    """``mode`` on a checkpoint's walks (see the module docstring)."""
     from walknet.bvh import Motion
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
     from walknet.generator import Generator
 
-    ck = Checkpoint.load(default_checkpoint_path())
+    ck = Checkpoint.load(checkpoint or default_checkpoint_path())
     gen = Generator(ck)
     model = find_model(gen.skeleton) or build_humanoid(gen.skeleton, None, None)
     model = str(model) if isinstance(model, Path) else model
-    print(f"generated walks, {seconds:g} s each, balance mode"
+    print(f"generated walks of {checkpoint or 'the shipped checkpoint'}, {seconds:g} s each, "
+          f"{mode} mode"
           f" ({'live stream' if stream else 'whole walk as reference'}"
           f"{', foot lock' if FOOT_LOCK else ''})")
     print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'MPJPE':>7s} {'slide kin':>9s} "
-          f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'RT x':>5s} "
-          f"{'reseeds':>7s}")
+          f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
+          f"{'RT x':>5s} {'reseeds':>7s}")
     totals = []
     for name, descs in generated_cases(seconds):
         gen.reset()
         reseeds = gen.reseeds
         if stream:
             reference = _Scripted(gen, descs)
-            tracker = Tracker(model, reference, mode_config("balance", rate, offline=True))
+            tracker = Tracker(model, reference, mode_config(mode, rate, offline=True))
             result = tracker.run(max_frames=len(descs) - 2)
         else:
             motion = Motion.from_poses([gen.step(d) for d in descs], gen.fps, name)
-            tracker = Tracker(model, motion, mode_config("balance", rate, offline=True))
+            tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
             result = tracker.run()
         r = table_row(result, tracker)
         totals.append(r)
         print(f"{name:26s} {r['survival_s']:5.1f}/{r['duration_s']:<3.0f} {r['falls']:5d} "
               f"{r['mpjpe_cm']:6.1f}c {r['slide_kin']:9.1f} {r['slide_phys']:10.1f} "
               f"{r['slide_phys'] / max(r['slide_kin'], 1e-9):6.2f} {r['pen_cm']:5.2f} "
-              f"{r['pen_max_cm']:7.2f} {r['rtf']:5.1f} {gen.reseeds - reseeds:7d}", flush=True)
+              f"{r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f} "
+              f"{gen.reseeds - reseeds:7d}", flush=True)
     whole = sum(r["falls"] == 0 for r in totals)
-    print(f"{whole} of {len(totals)} walks tracked to the end without a fall; median MPJPE "
-          f"{np.median([r['mpjpe_cm'] for r in totals]):.1f} cm, median sliding ratio "
+    print(f"{whole} of {len(totals)} walks tracked to the end without a fall; MPJPE under 5 cm "
+          f"in {sum(r['mpjpe_cm'] < 5 for r in totals)}, median "
+          f"{np.median([r['mpjpe_cm'] for r in totals]):.1f} cm; median sliding ratio "
           f"{np.nanmedian([r['slide_phys'] / max(r['slide_kin'], 1e-9) for r in totals]):.2f}")
 
 
@@ -337,6 +341,10 @@ def main(argv=None) -> int:
     ap.add_argument("--hz", type=str, default=None,
                     help="balance control rate(s), comma-separated HZ or HZ/KP/KD (servo gains); "
                          "default: the config's")
+    ap.add_argument("--mode", default="balance", choices=("pd", "assist", "balance"),
+                    help="with --generated: the tracking mode (default balance)")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="with --generated: the checkpoint (default the shipped one)")
     ap.add_argument("--foot-lock", action="store_true",
                     help="balance mode with the foot-lock reference repair")
     args = ap.parse_args(argv)
@@ -349,7 +357,7 @@ def main(argv=None) -> int:
     except ValueError:
         ap.error(f"--hz takes comma-separated HZ or HZ/KP/KD, got {args.hz!r}")
     if args.generated:
-        run_generated(args.seconds, args.stream, rates[0])
+        run_generated(args.seconds, args.stream, rates[0], args.mode, args.checkpoint)
         return 0
     if args.table:
         run_table(args.table, args.push, rates[0])

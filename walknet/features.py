@@ -505,8 +505,9 @@ class FeatureSpec:
            absolute exponential maps sit at |r| = 2.6-3.7 rad, where a map flips to the other
            side of pi: the thighs' rot_z and rot_x columns spread 2.45 and 1.82 rad (std) over
            two branches, a bimodal target no Gaussian visible unit fits, and the generator's
-           hips left the data's range first. Relative to the mean every joint stays within
-           about 1.5 rad. None: the absolute maps themselves (checkpoints written before this).
+           hips left the data's range first. Relative to the mean the thighs spread 0.10-0.27
+           rad and 99% of every joint's frames lie within 1.4 rad. None: the absolute maps
+           themselves (checkpoints written before this).
     """
 
     skeleton: Skeleton

@@ -753,7 +753,7 @@ def check_stability(checkpoint, ranges: DataRanges, config: StabilityConfig = St
             finite = np.all(np.isfinite(x), axis=1) & np.array(
                 [np.all(np.isfinite(p.translations)) for p in poses])
             nonfinite += ~finite
-            raw = ck.spec.relative(ck.spec.decode(np.where(np.isfinite(x), x, 0.0)))
+            raw = ck.spec.decode_relative(np.where(np.isfinite(x), x, 0.0))
             vals = raw[:, ranges.index]
             excess = np.maximum(lo - vals, vals - hi) / np.where(span > 0, span, 1.0)
             worst = np.maximum(worst, excess.max(axis=1) + config.range_margin)

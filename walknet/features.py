@@ -597,6 +597,10 @@ class FeatureSpec:
         """Raw frames (..., D_raw) of normalised features (..., D); removed columns get ``fill``.
         Rotations come back as scipy's exponential maps (norm at most pi): the same rotations
         as the encoded frames, not necessarily the same branch as a take's continuous maps."""
+        return self.absolute(self.decode_relative(x))
+
+    def decode_relative(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`decode` left in the :meth:`relative` space (rotations from the reference)."""
         x = np.asarray(x, dtype=float)
         if x.shape[-1:] != (self.num_features,):
             raise ValueError(f"decode expects {self.num_features} features, got shape {x.shape}")
@@ -604,7 +608,7 @@ class FeatureSpec:
             raise ValueError("decode: features have NaN or infinite values")
         raw = np.broadcast_to(self.fill, x.shape[:-1] + self.fill.shape).copy()
         raw[..., self.keep] = x * self.std + self.mean
-        return self.absolute(raw)
+        return raw
 
     def relative(self, raw: np.ndarray) -> np.ndarray:
         """Raw frames (..., D_raw) with every rotation triple as the exponential map of

@@ -181,6 +181,7 @@ class TrainingData:
         for name in ("frames", "z"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"training data: {name} holds NaN or infinite values")
+        self._runs = _run_lengths(len(self.frames), self.current)
 
     @classmethod
     def from_corpus(cls, corpus, n_past: int = 12) -> "TrainingData":
@@ -204,28 +205,13 @@ class TrainingData:
         ending just before each window's current frame, their descriptors (B, steps, K) for the
         last ``steps`` of them, and which windows have that much past in their own take (B,)."""
         ends = self.current[idx]
-        ok = self._run_lengths()[ends] > steps
+        ok = self._runs[ends] > steps
         # Windows without that much past read their own recorded window (unused by the caller).
         starts = np.where(ok, ends - steps, ends)
         last = len(self.frames) - 1
         seq = self.frames[np.minimum(starts[:, None] + np.arange(-self.n_past, steps)[None], last)]
         z = self.z[np.minimum(starts[:, None] + np.arange(steps)[None], last)]
         return torch.from_numpy(seq), torch.from_numpy(z), torch.from_numpy(ok)
-
-    def _run_lengths(self) -> np.ndarray:
-        """(F,) how many consecutive window ends finish at each frame (0 where none does): a
-        window whose run is longer than r has r earlier windows in its own take, since a take
-        boundary breaks the run for n_past frames."""
-        if getattr(self, "_runs", None) is None:
-            is_end = np.zeros(len(self.frames), bool)
-            is_end[self.current] = True
-            runs = np.zeros(len(self.frames), np.int64)
-            run = 0
-            for f, e in enumerate(is_end):
-                run = run + 1 if e else 0
-                runs[f] = run
-            self._runs = runs
-        return self._runs
 
     def fingerprint(self) -> str:
         """A hash of the record and of every frame, descriptor and window position, to refuse
@@ -262,6 +248,16 @@ class _State:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _run_lengths(n_frames: int, current: np.ndarray) -> np.ndarray:
+    """(F,) how many consecutive window ends finish at each frame (0 where none does): a window
+    whose run is longer than r has r earlier windows in its own take, since a take boundary
+    breaks the run for n_past frames."""
+    is_end = np.zeros(n_frames, bool)
+    is_end[current] = True
+    count = np.cumsum(is_end)
+    return count - np.maximum.accumulate(np.where(is_end, 0, count))
 
 
 def permutation(seed: int, epoch: int, n: int) -> np.ndarray:

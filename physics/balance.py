@@ -48,8 +48,8 @@ import mujoco
 import numpy as np
 
 from physics.qp import CondensedQP, QPResult
-from physics.repair import (RepairConfig, floor_lift, foot_lock_offsets, lock_feet, planted_feet,
-                            swing_lift)
+from physics.repair import (RepairConfig, clearance, floor_lift, foot_bodies, foot_lock_offsets,
+                            leg_dofs, lock_feet, planted_feet, subtree_geoms, swing_lift)
 
 log = logging.getLogger(__name__)
 
@@ -712,49 +712,6 @@ class MotionReference:
                               None if self.time_to_plant is None else lerp(self.time_to_plant))
 
 
-def leg_dofs(model: mujoco.MjModel, feet: list[int]) -> list[np.ndarray]:
-    """Per foot, the dofs of the bodies between the root and the foot, the foot's own included
-    (the root's free joint excluded)."""
-    root = int(model.jnt_bodyid[0])
-    out = []
-    for b in feet:
-        chain, k = [], int(b)
-        while k != root and k > 0:
-            chain.append(k)
-            k = int(model.body_parentid[k])
-        out.append(np.array([i for i in range(6, model.nv) if model.dof_bodyid[i] in chain], int))
-    return out
-
-
-def subtree_geoms(model: mujoco.MjModel, body: int) -> list[int]:
-    """Geoms of ``body`` and of every body below it."""
-    out = []
-    for g in range(model.ngeom):
-        b = int(model.geom_bodyid[g])
-        while b > 0 and b != body:
-            b = int(model.body_parentid[b])
-        if b == body:
-            out.append(g)
-    return out
-
-
-def clearance(model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int],
-              floor: list[int], distmax: float = 1.0):
-    """The lowest point of ``geoms`` over the ``floor`` geoms (needs ``data``'s kinematics).
-
-    Returns (signed distance in m, negative for penetration and capped at ``distmax``; the geom
-    it lies on; (3,) its world position).
-    """
-    best, best_g, point = distmax, geoms[0], data.geom_xpos[geoms[0]].copy()
-    fromto = np.zeros(6)
-    for g in geoms:
-        for w in floor:
-            dist = mujoco.mj_geomDistance(model, data, g, w, distmax, fromto)
-            if dist < best:
-                best, best_g, point = dist, g, fromto[:3].copy()
-    return best, best_g, point
-
-
 def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
     """Spherical interpolation of unit quaternions (w, x, y, z), the short way round."""
     if np.dot(q0, q1) < 0:
@@ -768,16 +725,6 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------------------------
 # The Tracker's "balance" mode
-
-
-def foot_bodies(model: mujoco.MjModel, sole_geoms: list[str]) -> list[int]:
-    """Body ids of the feet: per group of connected sole-geom bodies (foot and toes), the one
-    nearest the root. Raises ValueError when the model has no sole geoms."""
-    bodies = sorted({int(model.geom_bodyid[model.geom(g).id]) for g in sole_geoms})
-    if not bodies:
-        raise ValueError("the humanoid names no sole geoms: the balance controller needs feet")
-    feet = [b for b in bodies if int(model.body_parentid[b]) not in bodies]
-    return sorted(feet)
 
 
 class StreamReference:

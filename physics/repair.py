@@ -8,7 +8,9 @@ controller therefore follows a repaired reference and the metrics report the dif
 
 * a swing foot that moves fast in the floor plane is lifted, so it touches down only once it has
   slowed, and a fast one keeps a minimum clearance (recorded swings skim the floor by
-  millimetres, and a toe that catches it trips the body) (``swing_lift``);
+  millimetres, and a toe that catches it trips the body) (``swing_lift``); the PD and assist
+  modes, which track joint angles, get the clearance part frame by frame as an inverse-kinematics
+  lift of the target pose (:class:`SwingClearance`);
 * where the planted feet are below the floor the whole reference is raised to it
   (``floor_lift``; a push-off toe dipping deeper is not a reason to lift the body);
 * which foot the reference stands on (``planted_feet``: near the floor and slow) decides which
@@ -24,8 +26,9 @@ so what the repair changed shows there (MPJPE, foot sliding, penetration).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import mujoco
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 
@@ -186,8 +189,6 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
     the body is untouched. Frames with no correction are copied as they are. Where the leg cannot
     reach, the foot gets as close as the damping allows (best effort, never a jump elsewhere).
     """
-    import mujoco
-
     q = np.array(qpos, dtype=float)
     d = mujoco.MjData(model)
     jac = np.zeros((6, model.nv))
@@ -216,3 +217,111 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
             mujoco.mj_kinematics(model, d)
             mujoco.mj_comPos(model, d)
     return q
+
+
+# --------------------------------------------------------------------------------------------
+# Feet of a humanoid built by physics.mjcf
+
+
+def leg_dofs(model: mujoco.MjModel, feet: list[int]) -> list[np.ndarray]:
+    """Per foot, the dofs of the bodies between the root and the foot, the foot's own included
+    (the root's free joint excluded)."""
+    root = int(model.jnt_bodyid[0])
+    out = []
+    for b in feet:
+        chain, k = [], int(b)
+        while k != root and k > 0:
+            chain.append(k)
+            k = int(model.body_parentid[k])
+        out.append(np.array([i for i in range(6, model.nv) if model.dof_bodyid[i] in chain], int))
+    return out
+
+
+def subtree_geoms(model: mujoco.MjModel, body: int) -> list[int]:
+    """Geoms of ``body`` and of every body below it."""
+    out = []
+    for g in range(model.ngeom):
+        b = int(model.geom_bodyid[g])
+        while b > 0 and b != body:
+            b = int(model.body_parentid[b])
+        if b == body:
+            out.append(g)
+    return out
+
+
+def clearance(model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int],
+              floor: list[int], distmax: float = 1.0):
+    """The lowest point of ``geoms`` over the ``floor`` geoms (needs ``data``'s kinematics).
+
+    Returns (signed distance in m, negative for penetration and capped at ``distmax``; the geom
+    it lies on; (3,) its world position).
+    """
+    best, best_g, point = distmax, geoms[0], data.geom_xpos[geoms[0]].copy()
+    fromto = np.zeros(6)
+    for g in geoms:
+        for w in floor:
+            dist = mujoco.mj_geomDistance(model, data, g, w, distmax, fromto)
+            if dist < best:
+                best, best_g, point = dist, g, fromto[:3].copy()
+    return best, best_g, point
+
+
+def foot_bodies(model: mujoco.MjModel, sole_geoms: list[str]) -> list[int]:
+    """Body ids of the feet: per group of connected sole-geom bodies (foot and toes), the one
+    nearest the root. Raises ValueError when the model has no sole geoms."""
+    bodies = sorted({int(model.geom_bodyid[model.geom(g).id]) for g in sole_geoms})
+    if not bodies:
+        raise ValueError("the humanoid names no sole geoms: balance and foot repair need feet")
+    feet = [b for b in bodies if int(model.body_parentid[b]) not in bodies]
+    return sorted(feet)
+
+
+class SwingClearance:
+    """Frame by frame, the target pose with every fast swing foot lifted clear of the floor.
+
+    Why: a recorded swing foot skims the floor by a centimetre or two (the toe box of the
+    humanoid, thicker and longer than a real toe, comes 1.4 cm below it in mid-swing on
+    dataset-2_walk_normal_001), so tracked joint by joint the swing toe strikes the floor at
+    1-4 m/s: on that walk a contact force of 1,800 N on the swinging toe, the body thrown 7 cm up,
+    the stance foot off the floor and the swing foot 40 cm behind its target, once per stride.
+
+    For each foot, the lowest point of its geoms (toes included) in the target pose and that
+    point's floor-plane speed from the previous target (causal, so a live stream works) give the
+    lift of :func:`swing_lift` with ``config``; a lifted foot body is raised that much, its
+    orientation kept, by :func:`lock_feet` on its leg. A slow foot (landing or planted) is never
+    lifted. The metrics still compare with the reference as given.
+    """
+
+    def __init__(self, model: mujoco.MjModel, sole_geoms: list[str], config: RepairConfig):
+        self.model, self.config = model, config
+        self.feet = foot_bodies(model, sole_geoms)
+        self.legs = leg_dofs(model, self.feet)
+        self.geoms = [subtree_geoms(model, b) for b in self.feet]
+        self.floor = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
+        self._data = mujoco.MjData(model)
+        self._v = np.zeros(model.nv)
+        self._jac = np.zeros((3, model.nv))
+
+    def __call__(self, q_from: np.ndarray, q_to: np.ndarray, fps: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """(nq,) ``q_to`` with its fast swing feet lifted, and (F,) each foot's lift in metres.
+
+        q_from, q_to: (nq,) the previous target (as repaired) and the new one, ``fps`` apart.
+        """
+        m, d = self.model, self._data
+        mujoco.mj_differentiatePos(m, self._v, 1.0 / fps, q_from, q_to)
+        d.qpos[:] = q_to
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        F = len(self.feet)
+        low, vel = np.zeros(F), np.zeros((F, 3))
+        for f in range(F):
+            low[f], g, point = clearance(m, d, self.geoms[f], self.floor)
+            mujoco.mj_jac(m, d, self._jac, None, point, m.geom_bodyid[g])
+            vel[f] = self._jac @ self._v
+        lift = swing_lift(vel, low, self.config)
+        if not np.any(lift > 0):
+            return q_to, lift
+        offsets = np.zeros((1, F, 3))
+        offsets[0, :, 2] = lift
+        return lock_feet(m, q_to[None], self.feet, self.legs, offsets, self.config)[0], lift

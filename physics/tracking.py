@@ -55,6 +55,7 @@ import numpy as np
 
 from physics.frames import motion_to_qpos, pose_to_qpos, qpos_to_pose
 from physics.mjcf import ASSIST_DOFS, Humanoid, HumanoidConfig, build_humanoid, load_humanoid
+from physics.repair import RepairConfig, SwingClearance
 from walknet.bvh import Motion, Pose, Skeleton
 
 log = logging.getLogger(__name__)
@@ -94,6 +95,15 @@ class TrackerConfig:
     fall_height:   root below this fraction of its standing height counts as a fall.
     max_speed:     any joint speed above this (rad/s or m/s) counts as a numerical blow-up.
     place_on_floor: lift/lower the reference so its feet stand on the floor.
+    swing_clearance: in the "pd" and "assist" modes, a target pose's swing foot moving faster
+                   than RepairConfig.clear_speed keeps at least this many metres under its lowest
+                   point (:class:`physics.repair.SwingClearance`: the leg lifts it by inverse
+                   kinematics); 0 turns the repair off. The balance mode lifts swing feet in its
+                   own QP. 0.032, the balance repair's clearance: under assist, the 21 generated
+                   walks of ``walknet report`` (20 s each) went from a median MPJPE of 3.9 to
+                   1.8 cm (19 instead of 14 under 5 cm) and a median assist of 0.73 to 0.47 m g;
+                   recorded walks see ``benchmarks/results/tracking_table.txt``. Lifting by
+                   speed as well (the balance repair's lift_gain) measured no better there.
     """
 
     mode: str = "pd"
@@ -110,6 +120,7 @@ class TrackerConfig:
     fall_height: float = 0.5
     max_speed: float = 200.0
     place_on_floor: bool = True
+    swing_clearance: float = 0.032
 
     def validated(self) -> "TrackerConfig":
         if self.mode not in CONTROLLERS:
@@ -119,7 +130,7 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"TrackerConfig.{name} must be a positive number, got {v!r}")
-        for name in ("gain_scale", "assist_damping"):
+        for name in ("gain_scale", "assist_damping", "swing_clearance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerConfig.{name} must be >= 0, got {v!r}")
@@ -367,6 +378,7 @@ class TrackResult:
     feedforward: bool
     substeps: int
     timestep: float
+    swing_lift: np.ndarray
 
     @property
     def realtime_factor(self) -> float:
@@ -438,6 +450,9 @@ class Tracker:
         self.wall_s = 0.0
         self.assist_forces: list[float] = []
         self.assist_torques: list[float] = []
+        self.swing_lifts: list[float] = []
+        self._clearance_repair: SwingClearance | None = None
+        self._clearance = self._swing_clearance()
         self._assist_sum = np.zeros(2)
         self._assist_n = 0
         self._warnings = 0
@@ -482,6 +497,7 @@ class Tracker:
         self.config = replace(self.config, mode=mode)
         self.mode = mode
         self.controller = CONTROLLERS[mode](self)
+        self._clearance = self._swing_clearance()
 
     def set_servo_gains(self, scale: float) -> None:
         """Scale every hinge servo's kp by ``scale`` and kv by its square root (0: off)."""
@@ -510,6 +526,11 @@ class Tracker:
         t0 = time.perf_counter()
         q_from = self._q_ref
         q_to = pose_to_qpos(self.layout, target, self.height_offset)
+        lift = 0.0
+        if self._clearance is not None:
+            q_to, lifts = self._clearance(q_from, q_to, self.config.fps)
+            lift = float(lifts.max(initial=0.0))
+        self.swing_lifts.append(lift)
         v_ref = self._velocity(q_from, q_to)
         self.controller.frame(q_from, q_to, v_ref)
         self._assist_sum[:] = 0.0
@@ -576,7 +597,7 @@ class Tracker:
             duration_s=(len(sim) - 1) / fps, wall_s=self.wall_s, height_offset=self.height_offset,
             assist_force=np.array(self.assist_forces), assist_torque=np.array(self.assist_torques),
             feedforward=self.config.feedforward, substeps=self.substeps,
-            timestep=float(self.model.opt.timestep))
+            timestep=float(self.model.opt.timestep), swing_lift=np.array(self.swing_lifts))
 
     def stance_points(self, d: mujoco.MjData) -> list[tuple[int, np.ndarray]]:
         """(body id, world point on the floor) for each foot whose sole is within
@@ -598,6 +619,16 @@ class Tracker:
         return out
 
     # ---- internals --------------------------------------------------------------------------
+
+    def _swing_clearance(self) -> SwingClearance | None:
+        if self.mode not in ("pd", "assist") or self.config.swing_clearance <= 0:
+            return None
+        if self._clearance_repair is None:
+            base = getattr(self.config, "repair", None) or RepairConfig()
+            self._clearance_repair = SwingClearance(
+                self.model, self.layout.sole_geoms,
+                replace(base, lift_gain=0.0, min_clearance=self.config.swing_clearance))
+        return self._clearance_repair
 
     def _check_pose(self, pose: Pose) -> None:
         if not (np.all(np.isfinite(pose.rotations)) and np.all(np.isfinite(pose.translations))):

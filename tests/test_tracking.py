@@ -8,6 +8,7 @@ import pytest
 
 from physics import metrics
 from physics.mjcf import MODELS_DIR, build_humanoid, load_humanoid
+from physics.repair import RepairConfig, SwingClearance
 from physics.tracking import (CONTROLLERS, EndOfReference, GeneratorReference, Tracker,
                               TrackerConfig, register_controller, track_motion)
 from walknet.bvh import Pose, format_bvh, read_bvh
@@ -222,6 +223,73 @@ def test_recorded_bandai_walks_track_with_assist(shared_data):
         mpjpe = metrics.mpjpe_cm(result.physics.world_positions(),
                                  result.placed.world_positions())
         assert mpjpe < 5.0, name
+
+
+def test_a_fast_swing_foot_skimming_the_floor_is_lifted_to_the_clearance(model, walk):
+    repair = SwingClearance(model.model, model.layout.sole_geoms,
+                            RepairConfig(lift_gain=0.0, min_clearance=0.03))
+    tracker = Tracker(model, walk, TrackerConfig(mode="pd", swing_clearance=0.0))
+    q0 = tracker._q_ref.copy()
+    d = mujoco.MjData(model.model)
+
+    def lowest(q):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(model.model, d)
+        return [min(tracker._corners(d, g)[:, 2].min() for g in geoms)
+                for geoms in tracker._foot_groups]
+
+    # Standing still: nothing moves, nothing is lifted.
+    same, lift = repair(q0, q0, 30.0)
+    assert np.all(lift == 0.0) and np.array_equal(same, q0)
+    # The whole body gliding forward at 3 m/s: every foot is fast, and one closer to the floor
+    # than 3 cm is lifted to 3 cm with its orientation kept (a foot already higher is not).
+    ahead = q0.copy()
+    ahead[0] += 0.1
+    lifted, lift = repair(q0, ahead, 30.0)
+    low = np.array(lowest(ahead))
+    assert low.min() < 0.01
+    np.testing.assert_allclose(lift, np.clip(0.03 - low, 0.0, None), atol=1e-4)
+    after = np.array(lowest(lifted))
+    np.testing.assert_allclose(after, np.maximum(low, 0.03), atol=2e-3)
+    foot = repair.feet[int(np.argmax(lift))]
+    d.qpos[:] = ahead
+    mujoco.mj_kinematics(model.model, d)
+    before = d.xquat[foot].copy()
+    d.qpos[:] = lifted
+    mujoco.mj_kinematics(model.model, d)
+    assert abs(abs(np.dot(before, d.xquat[foot])) - 1.0) < 1e-4
+    np.testing.assert_array_equal(lifted[:7], ahead[:7])   # the root does not move
+
+
+def test_the_swing_clearance_repair_is_reported_and_can_be_turned_off(model, walk):
+    on = track_motion(model, walk, TrackerConfig(mode="assist"))
+    off = track_motion(model, walk, TrackerConfig(mode="assist", swing_clearance=0.0))
+    assert len(on.swing_lift) == on.physics.num_frames - 1
+    assert np.all(off.swing_lift == 0.0) and np.all(on.swing_lift >= 0.0)
+    assert np.all(on.swing_lift <= RepairConfig().lift_max + 1e-12)
+    # The metrics compare with the reference as given, not as repaired.
+    np.testing.assert_allclose(on.placed.world_positions(), off.placed.world_positions())
+    with pytest.raises(ValueError, match="swing_clearance"):
+        TrackerConfig(swing_clearance=-0.01).validated()
+
+
+def test_lifting_the_swing_toe_stops_it_striking_the_floor_on_a_recorded_walk(shared_data):
+    # Tracked joint by joint without the repair, this walk's swing toe hits the floor once a
+    # stride (1,800 N on the toe, the body thrown up, the swing foot 40 cm off its target).
+    take = read_bvh(shared_data / "bandai" / "dataset-2" / "dataset-2_walk_normal_001.bvh.gz")
+    names = take.skeleton.names
+    toes, hips = [names.index("Toes_L"), names.index("Toes_R")], names.index("Hips")
+    err = {}
+    for clearance in (0.0, 0.032):
+        result = track_motion(MODELS_DIR / "bandai.xml", take,
+                              TrackerConfig(mode="assist", swing_clearance=clearance))
+        err[clearance] = np.linalg.norm(result.physics.world_positions()
+                                        - result.placed.world_positions(), axis=-1)
+    assert err[0.0][:, toes].max() > 0.3 and err[0.032][:, toes].max() < 0.1
+    assert err[0.0][:, hips].max() > 0.05 and err[0.032][:, hips].max() < 0.03
+    # A lifted foot bends its knee (compared with the reference as given), yet the mean error
+    # over all joints falls.
+    assert err[0.032].mean() < 0.6 * err[0.0].mean()
 
 
 def test_the_model_copy_is_the_trackers_own(model, walk):

@@ -70,6 +70,10 @@ def register(subparsers) -> None:
     t.add_argument("--no-feedforward", action="store_true",
                    help="no inverse-dynamics feedforward torques")
     t.add_argument("--gain-scale", type=float, default=1.0, help="multiply servo stiffness")
+    t.add_argument("--swing-clearance", type=float, default=None, metavar="METRES",
+                   help="pd and assist modes: the least clearance a fast swing foot of the target "
+                        "keeps under its lowest point (default: TrackerConfig's, 0.032; 0: track "
+                        "the reference's feet as they are)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = t.add_argument_group("live generator (--generate, same descriptor flags as generate)")
     g.add_argument("--generate", action="store_true", help="track a live walknet Generator")
@@ -173,7 +177,9 @@ def run_track(args) -> int:
     if args.assist and args.balance:
         raise UserError("give --assist or --balance, not both")
     config = TrackerConfig(mode="balance" if args.balance else "assist" if args.assist else "pd",
-                           feedforward=not args.no_feedforward, gain_scale=args.gain_scale)
+                           feedforward=not args.no_feedforward, gain_scale=args.gain_scale,
+                           swing_clearance=TrackerConfig.swing_clearance
+                           if args.swing_clearance is None else args.swing_clearance)
     source, reference, skeleton, shape = _reference(args)
     model = _model(args, skeleton, shape)
     t0 = time.perf_counter()

@@ -27,6 +27,14 @@ maps (model, data, target qpos, target qvel) to actuation before every physics s
   size is recorded every substep and reported as ``assist_share`` = mean |force| / (m g).
 * ``"balance"``: the QP balance controller of :mod:`physics.balance` (another module's).
 
+Swing clearance. In the "pd" and "assist" modes each target pose is repaired before it is
+tracked: a swing foot moving fast and closer to the floor than ``swing_clearance`` is raised to
+it by inverse kinematics on its leg (:class:`physics.repair.SwingClearance`). Recorded swing toes
+skim the floor by a centimetre or two and the humanoid's toe boxes are larger than real toes, so
+without it the swing toe strikes the floor once a stride. The balance mode lifts its swing feet
+in its own QP. :attr:`TrackResult.swing_lift` says how much each frame was lifted; the metrics
+compare with the reference as given.
+
 A further mode is one :func:`register_controller` call with a factory ``f(tracker) ->
 Controller``; a torque-level controller turns the servos off with
 :meth:`Tracker.set_servo_gains` (0.0) and writes ``data.qfrc_applied``.
@@ -82,10 +90,12 @@ class TrackerConfig:
     contact_feedforward: in them, let the feet planted in the reference carry the root's share
                    (weight and push) instead of nobody. Measured worse (more foot sliding), off.
     stance_height: a sole within this of the floor, metres, counts as planted (contact_feedforward).
-    assist_hz:     natural frequency of the assist's root PD, horizontal and rotation, Hz. 4: on
-                   22 recorded Bandai walks every MPJPE is under 5 cm (worst 4.4) with a median
-                   assist of 0.57 m g; 3 Hz left 4 of them over 5 cm (worst 8.4, elderly) for
-                   0.56 m g, 5 Hz reaches a worst of 3.7 cm for 0.60 m g.
+    assist_hz:     natural frequency of the assist's root PD, horizontal and rotation, Hz. On
+                   the 22 recorded Bandai walks of the tracking table, with the swing-clearance
+                   repair, 4 Hz gives MPJPE median 1.1 cm (worst 1.5) for a median assist of
+                   0.36 m g, 3 Hz 1.3 (1.7) for 0.33, 2 Hz 1.7 (2.4) for 0.30, none falling.
+                   (Before the repair 4 Hz gave a worst of 4.4 cm for 0.57 m g and 3 Hz left 4
+                   walks over 5 cm.)
     assist_vertical_hz: the same for the root's height. 1: softer lets the legs carry more of
                    the weight on recorded walks (22 Bandai walks at 0.25 Hz: median assist 0.43
                    instead of 0.57 m g, worst MPJPE 4.5 cm) but lets generated walks sag and fall
@@ -102,8 +112,9 @@ class TrackerConfig:
                    own QP. 0.032, the balance repair's clearance: under assist, the 21 generated
                    walks of ``walknet report`` (20 s each) went from a median MPJPE of 3.9 to
                    1.8 cm (19 instead of 14 under 5 cm) and a median assist of 0.73 to 0.47 m g;
-                   recorded walks see ``benchmarks/results/tracking_table.txt``. Lifting by
-                   speed as well (the balance repair's lift_gain) measured no better there.
+                   the 22 recorded walks of ``benchmarks/results/tracking_table.txt`` from 2.3 to
+                   1.1 cm and 0.57 to 0.36 m g. Lifting by speed as well (the balance repair's
+                   lift_gain) measured no better on the generated walks.
     """
 
     mode: str = "pd"

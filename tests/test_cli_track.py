@@ -41,6 +41,7 @@ def test_track_with_assist_writes_kinematic_and_physics_metrics_side_by_side(tak
     assert phys["falls"] == 0 and phys["survival_s"] == pytest.approx(doc["duration_s"])
     assert phys["mpjpe_cm"] < 3.0
     assert 0.0 < phys["assist_share"] < 1.0
+    assert doc["swing_clearance_m"] == 0.032 and 0.0 <= doc["swing_lifted_fraction"] <= 1.0
     tracked = read_bvh(bvh)
     assert tracked.num_frames == 75 and tracked.skeleton.names == read_bvh(take).skeleton.names
 
@@ -52,6 +53,12 @@ def test_track_without_assist_reports_pd_its_falls_and_no_assist(take, tmp_path,
     assert phys["assist_share"] == 0.0
     assert phys["falls"] == len(phys["fall_times_s"]) >= 1
     assert phys["survival_s"] == pytest.approx(phys["fall_times_s"][0])
+
+
+def test_the_swing_clearance_repair_can_be_turned_off(take, tmp_path, capsys):
+    doc = run_json([str(take), "--assist", "--seconds", "1", "--swing-clearance", "0"], tmp_path,
+                   capsys)
+    assert doc["swing_clearance_m"] == 0.0 and doc["swing_lifted_fraction"] == 0.0
 
 
 def test_track_a_live_generator(tmp_path, capsys):
@@ -75,6 +82,7 @@ def test_track_a_live_generator(tmp_path, capsys):
     (["WALK"], "nothing to write"),
     (["WALK", "--json", "x.json", "--seconds", "-1"], "--seconds must be positive"),
     (["WALK", "--json", "x.json", "--model", "nope.xml"], "no MJCF file"),
+    (["WALK", "--json", "x.json", "--swing-clearance", "-1"], "swing_clearance must be >= 0"),
 ])
 def test_track_refuses_bad_requests_in_one_line(take, tmp_path, capsys, args, message):
     args = [str(take) if a == "WALK" else str(tmp_path / a) if a.endswith((".json", ".xml", ".bvh"))

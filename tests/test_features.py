@@ -447,3 +447,16 @@ def test_bandai_heading_faces_the_direction_of_travel(shared_data):
         raw, _, cols = motion_to_raw(read_bvh(f))
         forward = raw[:, col(cols, "root.vel_z")]
         assert np.median(forward) > 0.3 and np.mean(forward > 0) > 0.9, f.name
+
+
+def test_the_decoders_written_out_yaw_products_equal_scipys():
+    from walknet.features import _turn_floor_vector, _yaw_times, yaw_rotation
+
+    rng = np.random.default_rng(3)
+    yaw = rng.uniform(-7, 7, 50)
+    q = Rotation.random(50, random_state=4).as_quat()
+    np.testing.assert_allclose(_yaw_times(yaw, q),
+                               (yaw_rotation(yaw) * Rotation.from_quat(q)).as_quat(), atol=1e-12)
+    xz = rng.normal(size=(50, 2))
+    turned = yaw_rotation(yaw).apply(np.stack([xz[:, 0], np.zeros(50), xz[:, 1]], -1))
+    np.testing.assert_allclose(_turn_floor_vector(xz, yaw), turned[:, [0, 2]], atol=1e-12)

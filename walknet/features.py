@@ -81,6 +81,20 @@ def yaw_rotation(yaw: np.ndarray) -> Rotation:
     return Rotation.from_rotvec(np.asarray(yaw, dtype=float).reshape(-1, 1) * UP)
 
 
+def _yaw_times(yaw: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(T, 4) quaternions (x, y, z, w) of ``yaw_rotation(yaw) * q`` for q (T, 4), written out."""
+    s, c = np.sin(0.5 * yaw), np.cos(0.5 * yaw)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    return np.stack([c * x + s * z, c * y + s * w, c * z - s * x, c * w - s * y], axis=-1)
+
+
+def _turn_floor_vector(xz: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(T, 2) floor-plane vectors (x, z) turned by ``yaw`` about the up axis, as
+    ``yaw_rotation(yaw).apply`` turns (x, 0, z)."""
+    s, c = np.sin(yaw), np.cos(yaw)
+    return np.stack([c * xz[:, 0] + s * xz[:, 1], c * xz[:, 1] - s * xz[:, 0]], axis=-1)
+
+
 def heading_from_hips(lr_world: np.ndarray) -> np.ndarray:
     """(T,) heading yaw of ``up x lr`` for (T, 3) left-to-right hip vectors in world coordinates.
 
@@ -357,9 +371,10 @@ def _local_pose(raw: np.ndarray, xz: np.ndarray, yaw: np.ndarray, skeleton: Skel
             translations[:, c] = 0.0
         carrier_pos = carrier_pos + translations[0, c]
     n_rot = len(layout.rot_joints)
-    vecs = raw[:, 4:4 + 3 * (n_rot + 1)].reshape(T * (n_rot + 1), 3)
-    quats = Rotation.from_rotvec(vecs).as_quat().reshape(T, n_rot + 1, 4)
-    rotations[:, layout.root] = (yaw_rotation(yaw) * Rotation.from_quat(quats[:, 0])).as_quat()
+    # numpy rather than scipy's Rotation: a generator decodes every frame here, and for one agent
+    # scipy's per-call overhead was most of the decoding time (same numbers; a test checks).
+    quats = _quat_from_rotvec(raw[:, 4:4 + 3 * (n_rot + 1)].reshape(T, n_rot + 1, 3))
+    rotations[:, layout.root] = _yaw_times(yaw, quats[:, 0])
     rotations[:, list(layout.rot_joints)] = quats[:, 1:]
     root_pos = np.stack([xz[:, 0], raw[:, 2], xz[:, 1]], -1)
     translations[:, layout.root] = root_pos - carrier_pos
@@ -445,8 +460,7 @@ class BatchPoseDecoder:
                              f"got {raw.shape[0]}")
         moves = ~self._first
         self._yaw = self._yaw + np.where(moves, raw[:, 3] / self.fps, 0.0)
-        vel = np.stack([raw[:, 0], np.zeros(len(raw)), raw[:, 1]], -1) / self.fps
-        step = yaw_rotation(self._yaw).apply(vel)[:, [0, 2]]
+        step = _turn_floor_vector(raw[:, :2] / self.fps, self._yaw)
         self._xz = self._xz + np.where(moves[:, None], step, 0.0)
         self._first[:] = False
         rotations, translations = _local_pose(raw, self._xz, self._yaw, self.skeleton,

@@ -429,15 +429,18 @@ class BatchGenerator:
     def _recover(self, x: torch.Tensor) -> tuple[torch.Tensor, list[int]]:
         """Replace runaway agents' frames by the neutral window's last frame (NaN compares false,
         so one test catches both kinds); returns the frames and which agents to re-seed."""
-        worst = x.abs().amax(dim=1)
-        rms = x.square().mean(dim=1).sqrt()
+        # In numpy: for one agent, five small torch reductions cost more than the test itself.
+        xn = x.numpy()
+        with np.errstate(over="ignore", invalid="ignore"):
+            worst = np.abs(xn).max(axis=1)
+            rms = np.sqrt(np.mean(np.square(xn), axis=1))
         # NaN compares false, so "not within" catches non-finite frames too.
         ok = (worst <= self.config.runaway_abs) & (rms <= self.config.runaway_rms)
-        if bool(ok.all()):
+        if ok.all():
             return x, []
         x = x.clone()
         reseeded = []
-        for i in np.flatnonzero(~ok.numpy()).tolist():
+        for i in np.flatnonzero(~ok).tolist():
             w, r = float(worst[i]), float(rms[i])
             what = (f"a frame {r:.1f} std RMS from the mean (largest feature {w:.1f} std)"
                     if math.isfinite(w) and math.isfinite(r) else "a non-finite value")

@@ -279,11 +279,12 @@ def foot_bodies(model: mujoco.MjModel, sole_geoms: list[str]) -> list[int]:
 class SwingClearance:
     """Frame by frame, the target pose with every fast swing foot lifted clear of the floor.
 
-    Why: a recorded swing foot skims the floor by a centimetre or two (the toe box of the
-    humanoid, thicker and longer than a real toe, comes 1.4 cm below it in mid-swing on
-    dataset-2_walk_normal_001), so tracked joint by joint the swing toe strikes the floor at
-    1-4 m/s: on that walk a contact force of 1,800 N on the swinging toe, the body thrown 7 cm up,
-    the stance foot off the floor and the swing foot 40 cm behind its target, once per stride.
+    Why: a recorded swing foot skims the floor by a centimetre or two, and the humanoid's toe
+    box, thicker and longer than a real toe, dips up to 1.4 cm below the floor in the swings of
+    dataset-2_walk_normal_001 when posed as recorded. Tracked joint by joint, the swing toe then
+    strikes the floor while moving fast: on that walk, once per stride, up to 1,800 N on the
+    swinging toe, the body thrown 7 cm up, the stance foot off the floor and the swing foot
+    40-49 cm from its target.
 
     For each foot, the lowest point of its geoms (toes included) in the target pose and that
     point's floor-plane speed from the previous target (causal, so a live stream works) give the

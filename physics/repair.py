@@ -183,14 +183,15 @@ def foot_lock_offsets(sole_vel: np.ndarray, planted: np.ndarray, fps: float, lim
 
 
 def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarray],
-              offsets: np.ndarray, config: RepairConfig) -> np.ndarray:
+              offsets: np.ndarray, config: RepairConfig, data=None) -> np.ndarray:
     """(T, nq) ``qpos`` with each foot body moved by ``offsets`` (T, F, 3) and its orientation
     kept, by damped least squares on that foot's ``leg_dofs`` (MuJoCo's Jacobians); the rest of
     the body is untouched. Frames with no correction are copied as they are. Where the leg cannot
     reach, the foot gets as close as the damping allows (best effort, never a jump elsewhere).
+    ``data``: an MjData of ``model`` to work in (a caller that repairs every frame keeps one).
     """
     q = np.array(qpos, dtype=float)
-    d = mujoco.MjData(model)
+    d = mujoco.MjData(model) if data is None else data
     jac = np.zeros((6, model.nv))
     dq = np.zeros(model.nv)
     rerr = np.zeros(3)
@@ -325,4 +326,4 @@ class SwingClearance:
             return q_to, lift
         offsets = np.zeros((1, F, 3))
         offsets[0, :, 2] = lift
-        return lock_feet(m, q_to[None], self.feet, self.legs, offsets, self.config)[0], lift
+        return lock_feet(m, q_to[None], self.feet, self.legs, offsets, self.config, d)[0], lift

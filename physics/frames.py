@@ -122,11 +122,13 @@ def body_root_world(layout: "HumanoidLayout", rotations: np.ndarray, translation
 
 
 def motion_to_qpos(layout: "HumanoidLayout", rotations: np.ndarray,
-                   translations: np.ndarray, height_offset: float = 0.0) -> np.ndarray:
+                   translations: np.ndarray, height_offset: float = 0.0,
+                   unwrap: bool = True) -> np.ndarray:
     """(T, nq) humanoid qpos from local joint rotations (T, J, 4) and translations (T, J, 3).
 
-    height_offset: metres added to the root's height (the tracker's floor placement). Hinge
-    angles are unwrapped over time so a twist through +-pi does not jump.
+    height_offset: metres added to the root's height (the tracker's floor placement). With
+    ``unwrap`` hinge angles are unwrapped over time so a twist through +-pi does not jump;
+    without, every frame is converted as :func:`pose_to_qpos` converts it alone.
     """
     rotations = np.asarray(rotations, dtype=float)
     translations = np.asarray(translations, dtype=float)
@@ -144,7 +146,7 @@ def motion_to_qpos(layout: "HumanoidLayout", rotations: np.ndarray,
         # Hinge rotation = frame^-1 rest^-1 local frame, for all frames and bodies at once.
         rel = quat_mul(quat_mul(tab.pre[ks], rotations[:, joints]), tab.post[ks])
         angles = Rotation.from_quat(rel.reshape(-1, 4)).as_euler(order).reshape(T, len(ks), 3)
-        if T > 1:
+        if unwrap and T > 1:
             angles = np.unwrap(angles, axis=0)
         qpos[:, (7 + 3 * ks[:, None] + np.arange(3)).ravel()] = angles.reshape(T, -1)
     return qpos
@@ -163,26 +165,41 @@ def qpos_to_pose(layout: "HumanoidLayout", qpos: np.ndarray, template: Pose,
     rotations of merged joints such as fingers, the carriers above the body root, every
     translation but the root's). ``height_offset`` is subtracted from the root height.
     """
+    rotations, translations = qpos_to_motion(layout, np.asarray(qpos, dtype=float)[None],
+                                             template.rotations[None],
+                                             template.translations[None], height_offset)
+    return Pose(layout.skeleton, rotations[0], translations[0])
+
+
+def qpos_to_motion(layout: "HumanoidLayout", qpos: np.ndarray, rotations: np.ndarray,
+                   translations: np.ndarray, height_offset: float = 0.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Local rotations (T, J, 4) and translations (T, J, 3) of humanoid qpos frames (T, nq):
+    :func:`qpos_to_pose` for many frames at once, the template frames given as arrays (T, J, 4)
+    and (T, J, 3) (a tracker converts a whole run in one call)."""
     tab = _table(layout)
-    rotations = template.rotations.copy()
-    translations = template.translations.copy()
-    world = quat_mul(quat_mul(quat_conj(_UP_TO_Z_Q), to_xyzw(qpos[3:7])),
+    qpos = np.asarray(qpos, dtype=float)
+    rotations = np.array(rotations, dtype=float)
+    translations = np.array(translations, dtype=float)
+    T = qpos.shape[0]
+    world = quat_mul(quat_mul(quat_conj(_UP_TO_Z_Q), to_xyzw(qpos[:, 3:7])),
                      quat_conj(tab.root_frame))
-    p = np.array(qpos[:3], dtype=float)
-    p[2] -= height_offset
+    p = qpos[:, :3].copy()
+    p[:, 2] -= height_offset
     p_world = vec_from_mj(p)
     # The body root's local pose is relative to the carriers above it, taken from the template.
-    c_pos, c_rot = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+    c_pos, c_rot = np.zeros((T, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (T, 1))
     for j in tab.chain[:-1]:
-        c_pos = c_pos + quat_apply(c_rot, translations[j])
-        c_rot = quat_mul(c_rot, rotations[j])
-    rotations[tab.root] = quat_mul(quat_conj(c_rot), world)
-    translations[tab.root] = quat_apply(quat_conj(c_rot), p_world - c_pos)
-    angles = np.asarray(qpos[7:], dtype=float).reshape(-1, 3)
+        c_pos = c_pos + quat_apply(c_rot, translations[:, j])
+        c_rot = quat_mul(c_rot, rotations[:, j])
+    rotations[:, tab.root] = quat_mul(quat_conj(c_rot), world)
+    translations[:, tab.root] = quat_apply(quat_conj(c_rot), p_world - c_pos)
+    angles = qpos[:, 7:].reshape(T, -1, 3)
     for order, ks, joints in tab.groups:
-        hinge = Rotation.from_euler(order, angles[ks]).as_quat()
-        rotations[joints] = quat_mul(quat_mul(tab.rest_frame[ks], hinge), tab.frame_inv[ks])
-    return Pose(layout.skeleton, rotations, translations)
+        hinge = Rotation.from_euler(order, angles[:, ks].reshape(-1, 3)).as_quat()
+        rotations[:, joints] = quat_mul(quat_mul(tab.rest_frame[ks], hinge.reshape(T, len(ks), 4)),
+                                        tab.frame_inv[ks])
+    return rotations, translations
 
 
 def world_joint_positions_mj(pose: Pose) -> np.ndarray:

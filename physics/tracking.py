@@ -61,7 +61,7 @@ from typing import Callable, Protocol
 import mujoco
 import numpy as np
 
-from physics.frames import motion_to_qpos, pose_to_qpos, qpos_to_pose
+from physics.frames import motion_to_qpos, pose_to_qpos, qpos_to_motion, qpos_to_pose
 from physics.mjcf import ASSIST_DOFS, Humanoid, HumanoidConfig, build_humanoid, load_humanoid
 from physics.repair import RepairConfig, SwingClearance
 from walknet.bvh import Motion, Pose, Skeleton
@@ -468,20 +468,24 @@ class Tracker:
         self._assist_n = 0
         self._warnings = 0
 
-        first = self.reference.step()
-        self._check_pose(first)
+        self._consumed = 0    # reference frames taken so far
+        self._targets = None  # a Motion's frames as qpos, converted at once (see _target_qpos)
+        first = self._next_pose()
         self.first_pose = first
         q0 = pose_to_qpos(self.layout, first)
         self.height_offset = self._placement(q0) if self.config.place_on_floor else 0.0
         q0[2] += self.height_offset
+        if isinstance(self.reference, MotionReference):
+            mo = self.reference.motion
+            self._targets = motion_to_qpos(self.layout, mo.rotations, mo.translations,
+                                           self.height_offset, unwrap=False)
         self._q_ref, self._template = q0, first
         # The first frame's velocity needs the second frame; it is kept for the first step.
         self._pending: Pose | None = None
         v0 = np.zeros(self.model.nv)
         try:
-            self._pending = self.reference.step()
-            self._check_pose(self._pending)
-            v0 = self._velocity(q0, pose_to_qpos(self.layout, self._pending, self.height_offset))
+            self._pending = self._next_pose()
+            v0 = self._velocity(q0, self._target_qpos(self._pending, 1))
         except EndOfReference:
             pass
         self._reset_to(q0, v0)
@@ -529,14 +533,18 @@ class Tracker:
 
         Raises :class:`EndOfReference` when a finite reference is exhausted.
         """
+        self._advance()
+        return self.current_pose()
+
+    def _advance(self) -> None:
+        """:meth:`step` without building the simulated Pose (``run`` converts all at the end)."""
         if self._pending is not None:
             target, self._pending = self._pending, None
         else:
-            target = self.reference.step()
-            self._check_pose(target)
+            target = self._next_pose()
         t0 = time.perf_counter()
         q_from = self._q_ref
-        q_to = pose_to_qpos(self.layout, target, self.height_offset)
+        q_to = self._target_qpos(target, self._consumed - 1)
         lift = 0.0
         if self._clearance is not None:
             q_to, lifts = self._clearance(q_from, q_to, self.config.fps)
@@ -575,13 +583,12 @@ class Tracker:
             self._reset_to(q_to, v_ref)
             self.controller.reset()
         self.wall_s += time.perf_counter() - t0
-        return self.current_pose()
 
     def run(self, max_frames: int | None = None, progress: bool = False) -> TrackResult:
         """Track until the reference ends or ``max_frames`` frames have been stepped."""
         from tqdm import tqdm
 
-        kin, sim = [self.first_pose], [self.current_pose()]
+        kin, sim = [self.first_pose], [self.data.qpos.copy()]
         total = max_frames
         if isinstance(self.reference, MotionReference):
             left = len(self.reference) - 1
@@ -590,20 +597,26 @@ class Tracker:
                   unit="frame") as bar:
             while max_frames is None or len(sim) <= max_frames:
                 try:
-                    pose = self.step()
+                    self._advance()
                 except EndOfReference:
                     break
                 kin.append(self._template)
-                sim.append(pose)
+                sim.append(self.data.qpos.copy())
                 bar.update(1)
         fps = self.config.fps
         kinematic = Motion.from_poses(kin, fps, "reference")
+        # The simulated poses in one conversion; the reference frames give what the model does
+        # not simulate, as current_pose's template does.
+        rotations, translations = qpos_to_motion(self.layout, np.array(sim),
+                                                 kinematic.rotations, kinematic.translations)
+        physics = Motion(kinematic.skeleton, rotations, translations, fps,
+                         f"physics ({self.mode})")
         placed = Motion(kinematic.skeleton, kinematic.rotations.copy(),
                         kinematic.translations.copy(), fps, "reference (placed)")
         top = self.layout.carriers[0] if self.layout.carriers else self.layout.root
         placed.translations[:, self.skeleton.index(top), 1] += self.height_offset
         return TrackResult(
-            kinematic=kinematic, physics=Motion.from_poses(sim, fps, f"physics ({self.mode})"),
+            kinematic=kinematic, physics=physics,
             placed=placed, mode=self.mode, falls=self.falls, fall_times=list(self.fall_times),
             duration_s=(len(sim) - 1) / fps, wall_s=self.wall_s, height_offset=self.height_offset,
             assist_force=np.array(self.assist_forces), assist_torque=np.array(self.assist_torques),
@@ -640,6 +653,18 @@ class Tracker:
                 self.model, self.layout.sole_geoms,
                 replace(base, lift_gain=0.0, min_clearance=self.config.swing_clearance))
         return self._clearance_repair
+
+    def _next_pose(self) -> Pose:
+        pose = self.reference.step()
+        self._check_pose(pose)
+        self._consumed += 1
+        return pose
+
+    def _target_qpos(self, pose: Pose, index: int) -> np.ndarray:
+        """The qpos of reference frame ``index`` (``pose``), placed on the floor."""
+        if self._targets is not None:
+            return self._targets[index].copy()
+        return pose_to_qpos(self.layout, pose, self.height_offset)
 
     def _check_pose(self, pose: Pose) -> None:
         if not (np.all(np.isfinite(pose.rotations)) and np.all(np.isfinite(pose.translations))):

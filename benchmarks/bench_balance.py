@@ -12,7 +12,8 @@
 
 With ``--table TAKE ...`` it instead tracks each take whole in the three modes (with no QP time
 limit, so that the machine's load cannot change who falls) and prints the
-comparison the balance issue asks for: survival (time to the first fall) and falls, MPJPE,
+comparison the balance issue asks for: survival (time to the first fall) and falls (``drift``:
+how many of them were path drift, the figure upright but 0.5 m off the reference's path), MPJPE,
 foot sliding of the kinematic input and of the physics output, penetration, assist share and
 real-time factor, plus a push test (``--push N``: N newtons for 0.2 s on the pelvis from the
 side and from behind, 1 s into the take).
@@ -153,6 +154,7 @@ def table_row(result, tracker) -> dict:
     return {
         "survival_s": metrics.survival_time(result.fall_times, result.duration_s),
         "falls": result.falls,
+        "drift": result.fall_reasons.count("path drift"),
         "mpjpe_cm": metrics.mpjpe_cm(sim_pos, result.placed.world_positions()),
         "slide_kin": kin.foot_slide_cm_s, "slide_phys": phys.foot_slide_cm_s,
         "pen_cm": phys.penetration_cm, "pen_max_cm": phys.penetration_max_cm,
@@ -175,7 +177,8 @@ def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: floa
 
 
 def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
-    header = (f"{'take':44s} {'mode':8s} {'survival':>9s} {'falls':>5s} {'MPJPE':>7s} "
+    header = (f"{'take':44s} {'mode':8s} {'survival':>9s} {'falls':>5s} {'drift':>5s} "
+              f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
               f"{'assist':>6s} {'RT x':>5s}")
     print(header)
@@ -190,7 +193,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
             r = table_row(tracker.run(), tracker)
             rows[mode].append(r)
             print(f"{path.name[:44]:44s} {mode:8s} {r['survival_s']:5.1f}/{r['duration_s']:<3.0f}"
-                  f" {r['falls']:5d} {r['mpjpe_cm']:6.1f}c {r['slide_kin']:9.1f} "
+                  f" {r['falls']:5d} {r['drift']:5d} {r['mpjpe_cm']:6.1f}c "
+                  f"{r['slide_kin']:9.1f} "
                   f"{r['slide_phys']:10.1f} {r['slide_phys'] / r['slide_kin']:6.2f} "
                   f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}",
                   flush=True)
@@ -228,7 +232,9 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
     phys = np.array([r["slide_phys"] for r in rows])
     both = np.isfinite(kin) & np.isfinite(phys)
     line = (f"{mode:8s} {sum(r['falls'] == 0 for r in rows)}/{len(rows)} without a fall "
-            f"({sum(r['falls'] for r in rows)} falls); MPJPE median {np.median(mp):.1f} cm, "
+            f"({sum(r['falls'] for r in rows)} falls, {sum(r['drift'] for r in rows)} of them "
+            f"path drift: upright, off the reference's path); MPJPE median "
+            f"{np.median(mp):.1f} cm, "
             f"max {mp.max():.1f}, under 5 cm on {int((mp < 5).sum())}; sliding median kinematic "
             f"{np.median(kin[both]):.1f} -> physics {np.median(phys[both]):.1f} cm/s (physics "
             f"lower on {int((phys[both] < kin[both]).sum())} of {int(both.sum())}); penetration max "
@@ -296,7 +302,8 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"{mode} mode"
           f" ({'live stream' if stream else 'whole walk as reference'}"
           f"{', foot lock' if FOOT_LOCK else ''})")
-    print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'MPJPE':>7s} {'slide kin':>9s} "
+    print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'drift':>5s} {'MPJPE':>7s} "
+          f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
           f"{'RT x':>5s} {'reseeds':>7s}")
     totals = []
@@ -314,12 +321,15 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
         r = table_row(result, tracker)
         totals.append(r)
         print(f"{name:26s} {r['survival_s']:5.1f}/{r['duration_s']:<3.0f} {r['falls']:5d} "
-              f"{r['mpjpe_cm']:6.1f}c {r['slide_kin']:9.1f} {r['slide_phys']:10.1f} "
+              f"{r['drift']:5d} {r['mpjpe_cm']:6.1f}c {r['slide_kin']:9.1f} "
+              f"{r['slide_phys']:10.1f} "
               f"{r['slide_phys'] / max(r['slide_kin'], 1e-9):6.2f} {r['pen_cm']:5.2f} "
               f"{r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f} "
               f"{gen.reseeds - reseeds:7d}", flush=True)
     whole = sum(r["falls"] == 0 for r in totals)
-    print(f"{whole} of {len(totals)} walks tracked to the end without a fall; MPJPE under 5 cm "
+    print(f"{whole} of {len(totals)} walks tracked to the end without a fall "
+          f"({sum(r['drift'] for r in totals)} of {sum(r['falls'] for r in totals)} falls path "
+          f"drift); MPJPE under 5 cm "
           f"in {sum(r['mpjpe_cm'] < 5 for r in totals)}, median "
           f"{np.median([r['mpjpe_cm'] for r in totals]):.1f} cm; median sliding ratio "
           f"{np.nanmedian([r['slide_phys'] / max(r['slide_kin'], 1e-9) for r in totals]):.2f}")

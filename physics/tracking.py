@@ -42,8 +42,13 @@ Controller``; a torque-level controller turns the servos off with
 Falls. After every frame: the mean distance of the simulated joints from the reference's (over
 ``fall_distance``, 0.5 m), the root height (under ``fall_height`` of its standing height) and the
 numerics (non-finite qpos/qvel/qacc, MuJoCo's bad-state warnings, runaway speeds) are checked.
-Any of them is a fall: counted, its time recorded in :attr:`Tracker.fall_times`, a line logged,
-and the figure put back onto the reference pose and velocity; tracking goes on.
+Any of them is a fall: counted, its time and reason recorded in :attr:`Tracker.fall_times` and
+:attr:`Tracker.fall_reasons`, a line logged, and the figure put back onto the reference pose and
+velocity; tracking goes on. A deviation fall whose joints come within half of ``fall_distance``
+once the reference is moved to the figure's floor position, its root within ``DRIFT_SAG_M`` of
+the reference's height, is named ``"path drift"`` (the figure is upright, off the reference's
+path) rather than ``"pose"``; both count as falls. Where the reference itself jumped (a
+generator's re-seed) the reset starts at rest rather than at the jump's velocity.
 
 Floor placement. The reference is lifted or lowered once, by :attr:`Tracker.height_offset`
 metres, so its feet stand on the floor (see :meth:`Tracker._placement`); the simulated poses are
@@ -69,6 +74,11 @@ from walknet.bvh import Motion, Pose, Skeleton
 log = logging.getLogger(__name__)
 
 PLACEMENT_S = 2.0  # seconds of a Motion whose planted feet set its floor placement
+DRIFT_SAG_M = 0.1  # a "path drift" fall keeps the root within this of the reference's height
+# A reference velocity beyond these is a jump, not a motion (recorded Bandai walks and runs reach
+# 4.3 m/s at the root and 16 rad/s in a hinge); a reset after a jump starts at rest.
+JUMP_LINEAR_M_S = 10.0
+JUMP_ANGULAR_RAD_S = 50.0
 _BAD_STATE = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
               mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL)
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
@@ -381,6 +391,7 @@ class TrackResult:
     mode: str
     falls: int
     fall_times: list[float]
+    fall_reasons: list[str]
     duration_s: float
     wall_s: float
     height_offset: float
@@ -456,6 +467,7 @@ class Tracker:
 
         self.falls = 0
         self.fall_times: list[float] = []
+        self.fall_reasons: list[str] = []   # "path drift", "pose", "low root", "numerics"
         self.frame = 0
         self.time = 0.0
         self.wall_s = 0.0
@@ -574,13 +586,15 @@ class Tracker:
         self.frame += 1
         self.time = self.frame / self.config.fps
         self._q_ref, self._template = q_to, target
-        reason = self._failure(q_to)
-        if reason:
+        failure = self._failure(q_to)
+        if failure:
+            kind, reason = failure
             self.falls += 1
             self.fall_times.append(self.time)
+            self.fall_reasons.append(kind)
             log.info("fall %d at %.2f s (%s): reset onto the reference", self.falls, self.time,
                      reason)
-            self._reset_to(q_to, v_ref)
+            self._reset_to(q_to, v_ref if self._continuous(v_ref) else np.zeros_like(v_ref))
             self.controller.reset()
         self.wall_s += time.perf_counter() - t0
 
@@ -618,6 +632,7 @@ class Tracker:
         return TrackResult(
             kinematic=kinematic, physics=physics,
             placed=placed, mode=self.mode, falls=self.falls, fall_times=list(self.fall_times),
+            fall_reasons=list(self.fall_reasons),
             duration_s=(len(sim) - 1) / fps, wall_s=self.wall_s, height_offset=self.height_offset,
             assist_force=np.array(self.assist_forces), assist_torque=np.array(self.assist_torques),
             feedforward=self.config.feedforward, substeps=self.substeps,
@@ -721,27 +736,45 @@ class Tracker:
         """How many times MuJoCo found a non-finite or huge state (it then resets the data)."""
         return sum(int(self.data.warning[w].number) for w in _BAD_STATE)
 
-    def _failure(self, q_ref: np.ndarray) -> str | None:
-        """Why the simulation counts as fallen (or blown up) now, None if it does not."""
+    def _failure(self, q_ref: np.ndarray) -> tuple[str, str] | None:
+        """(kind, why) when the simulation counts as fallen (or blown up) now, None if not."""
         d = self.data
         if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
                 and np.all(np.isfinite(d.qacc))):
-            return "non-finite state"
+            return "numerics", "non-finite state"
         if self._bad_warnings() != self._warnings:
-            return "MuJoCo reported an unstable simulation"
+            return "numerics", "MuJoCo reported an unstable simulation"
         speed = float(np.abs(d.qvel).max())
         if speed > self.config.max_speed:
-            return f"runaway speed {speed:.0f}"
+            return "numerics", f"runaway speed {speed:.0f}"
+        dev = self._deviation(q_ref)
+        if dev > self.config.fall_distance:
+            q = q_ref.copy()
+            q[:2] = d.qpos[:2]
+            rest = self._deviation(q)
+            sag = float(q_ref[2] - d.qpos[2])
+            upright = rest < 0.5 * self.config.fall_distance and abs(sag) < DRIFT_SAG_M
+            return ("path drift" if upright else "pose"), (
+                f"mean joint deviation {dev:.2f} m, {rest:.2f} m with the reference moved onto "
+                f"the figure's floor position; root {100 * sag:.0f} cm below the reference's")
+        if d.qpos[2] < self.config.fall_height * self.layout.root_height:
+            return "low root", f"root at {d.qpos[2]:.2f} m"
+        return None
+
+    @staticmethod
+    def _continuous(v_ref: np.ndarray) -> bool:
+        """Whether a reference velocity (nv,) is a motion's rather than a jump's (a generator's
+        re-seed, a teleport): reset onto it, the figure would fly off and fall again."""
+        return (float(np.linalg.norm(v_ref[:3])) <= JUMP_LINEAR_M_S
+                and float(np.abs(v_ref[3:]).max(initial=0.0)) <= JUMP_ANGULAR_RAD_S)
+
+    def _deviation(self, q_ref: np.ndarray) -> float:
+        """Mean distance (m) of the simulated joints from those of the pose ``q_ref``."""
         rd = self._ref_data
         rd.qpos[:] = q_ref
         mujoco.mj_kinematics(self.model, rd)
         ids = self._site_ids
-        dev = float(np.linalg.norm(d.site_xpos[ids] - rd.site_xpos[ids], axis=1).mean())
-        if dev > self.config.fall_distance:
-            return f"mean joint deviation {dev:.2f} m"
-        if d.qpos[2] < self.config.fall_height * self.layout.root_height:
-            return f"root at {d.qpos[2]:.2f} m"
-        return None
+        return float(np.linalg.norm(self.data.site_xpos[ids] - rd.site_xpos[ids], axis=1).mean())
 
 
 def track_motion(model_or_skeleton, motion: Motion, config: TrackerConfig | None = None,

@@ -51,7 +51,7 @@ def test_track_without_assist_reports_pd_its_falls_and_no_assist(take, tmp_path,
     assert doc["mode"] == "pd" and doc["frames"] == 61
     phys = doc["physics"]
     assert phys["assist_share"] == 0.0
-    assert phys["falls"] == len(phys["fall_times_s"]) >= 1
+    assert phys["falls"] == len(phys["fall_times_s"]) == len(phys["fall_reasons"]) >= 1
     assert phys["survival_s"] == pytest.approx(phys["fall_times_s"][0])
 
 

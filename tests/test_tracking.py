@@ -2,6 +2,8 @@
 up and on its feet, falls and blow-ups are counted and recovered from, and modes are pluggable."""
 from __future__ import annotations
 
+import copy
+
 import mujoco
 import numpy as np
 import pytest
@@ -84,12 +86,25 @@ def test_pd_alone_falls_and_each_fall_is_counted_timed_and_recovered(model, walk
     tracker = Tracker(model, walk, TrackerConfig(mode="pd"))
     result = tracker.run()
     assert result.mode == "pd"
-    assert 1 <= result.falls == len(result.fall_times)
+    assert 1 <= result.falls == len(result.fall_times) == len(result.fall_reasons)
+    assert set(result.fall_reasons) <= {"path drift", "pose", "low root", "numerics"}
     assert np.all(np.diff(result.fall_times) > 0)
     assert 0.0 < metrics.survival_time(result.fall_times, result.duration_s) < result.duration_s
     # It was put back on the reference and went on to the last frame.
     assert result.physics.num_frames == walk.num_frames
     assert np.all(result.assist_force == 0.0)
+
+
+def test_a_figure_left_behind_upright_is_a_path_drift_fall(model, walk):
+    # From frame 30 the reference walks on 1 m to the side: the figure cannot follow a jump, so
+    # it falls by distance, but its pose, moved onto its own floor position, still matches.
+    jumped = copy.deepcopy(walk)
+    root = jumped.skeleton.root_index()
+    jumped.translations[30:, root, 0] += 1.0
+    result = track_motion(model, jumped, TrackerConfig(mode="assist"))
+    assert result.fall_reasons == ["path drift"] and result.fall_times == [pytest.approx(1.0)]
+    # Put back onto the reference at rest, not at the jump's 30 m/s, it walks on from there.
+    assert result.physics.num_frames == jumped.num_frames
 
 
 def test_a_numerical_blow_up_is_caught_like_a_fall(model, walk):

@@ -123,14 +123,6 @@ def _descendants(skeleton: Skeleton, j: int) -> list[int]:
     return sorted(out)
 
 
-def _depth(skeleton: Skeleton, j: int) -> int:
-    d = 0
-    while skeleton.parents[j] >= 0:
-        j = int(skeleton.parents[j])
-        d += 1
-    return d
-
-
 def foot_points(skeleton: Skeleton, end_sites: bool = False) -> dict[str, list[int]]:
     """For "left" and "right": the point indices of that foot, ankle first.
 
@@ -144,7 +136,7 @@ def foot_points(skeleton: Skeleton, end_sites: bool = False) -> dict[str, list[i
     ends = end_site_joints(skeleton) if end_sites else []
     feet = {}
     for side in ("left", "right"):
-        cands = [(rank, _depth(skeleton, j), j) for j, n in enumerate(skeleton.names)
+        cands = [(rank, skeleton.depth(j), j) for j, n in enumerate(skeleton.names)
                  if _side(n) == side and (rank := _ankle_rank(n)) is not None]
         if not cands:
             raise ValueError(f"cannot find the {side} foot: no joint is named like an ankle or a "

@@ -91,6 +91,14 @@ class Skeleton:
     def children(self, j: int) -> list[int]:
         return [int(c) for c in np.flatnonzero(self.parents == j)]
 
+    def depth(self, j: int) -> int:
+        """How many joints lie above joint ``j`` (0 for the root)."""
+        d = 0
+        while self.parents[j] >= 0:
+            j = int(self.parents[j])
+            d += 1
+        return d
+
     def has_position(self, j: int) -> bool:
         return any(c in POSITION_CHANNELS for c in self.channels[j])
 

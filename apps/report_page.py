@@ -16,7 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
-from apps.report import table_cells
+from apps.report_summary import table_cells
 
 
 

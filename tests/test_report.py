@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from apps import cli
-from apps.report import (ReportConfig, aggregate, choose_mode, comparable, run_study,
-                         select_takes, study_grid, summarise)
+from apps.report import ReportConfig, comparable, run_study, select_takes, study_grid
+from apps.report_summary import aggregate, choose_mode, summarise
 from _model_helpers import train_tiny
 from walknet.bvh import write_bvh
 from walknet.descriptor import LabelTable

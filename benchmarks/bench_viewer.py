@@ -11,18 +11,18 @@ from __future__ import annotations
 
 import argparse
 import os
-from types import SimpleNamespace
 
 import torch
 
 SETTINGS = [
-    ("1 agent, kinematic", dict(crowd=1, no_physics=True)),
-    ("1 agent, physics (assist)", dict(crowd=1, no_physics=False)),
-    ("crowd of 20, physics where it fits", dict(crowd=20, no_physics=False)),
+    ("1 agent, kinematic", ["--crowd", "1", "--no-physics"]),
+    ("1 agent, physics (assist)", ["--crowd", "1"]),
+    ("crowd of 20, physics where it fits", ["--crowd", "20"]),
 ]
 
 
 def main(argv=None) -> int:
+    from apps.cli import build_parser
     from apps.cmd_view import build_session
     from apps.viewer.headless import egl_context, run_headless
 
@@ -37,9 +37,11 @@ def main(argv=None) -> int:
     print(f"renderer: {ctx.info['GL_RENDERER']}, {os.cpu_count()} cores, {w}x{h}")
     base = None
     for name, opts in SETTINGS:
-        ns = SimpleNamespace(checkpoint=args.checkpoint, script=None, pd=False, no_ghost=False,
-                             follow=True, seed=0, **opts)
-        session = build_session(ns)
+        # The viewer's own command line, so the benchmark builds what `walknet view` builds.
+        argv = ["view", "--headless", "--follow", *opts]
+        if args.checkpoint:
+            argv += ["--checkpoint", args.checkpoint]
+        session = build_session(build_parser().parse_args(argv))
         load = os.getloadavg()[0]
         t0 = os.times()
         r = run_headless(session, args.seconds, (w, h), progress=False, ctx=ctx)

@@ -481,16 +481,19 @@ class Tracker:
         self._warnings = 0
 
         self._consumed = 0    # reference frames taken so far
-        self._targets = None  # a Motion's frames as qpos, converted at once (see _target_qpos)
-        first = self._next_pose()
-        self.first_pose = first
-        q0 = pose_to_qpos(self.layout, first)
-        self.height_offset = self._placement(q0) if self.config.place_on_floor else 0.0
-        q0[2] += self.height_offset
+        # A Motion's frames as qpos, converted at once (see _target_qpos); placed below.
+        self._targets = None
         if isinstance(self.reference, MotionReference):
             mo = self.reference.motion
             self._targets = motion_to_qpos(self.layout, mo.rotations, mo.translations,
-                                           self.height_offset, unwrap=False)
+                                           unwrap=False)
+        first = self._next_pose()
+        self.first_pose = first
+        q0 = pose_to_qpos(self.layout, first) if self._targets is None else self._targets[0].copy()
+        self.height_offset = self._placement(q0) if self.config.place_on_floor else 0.0
+        q0[2] += self.height_offset
+        if self._targets is not None:
+            self._targets[:, 2] += self.height_offset
         self._q_ref, self._template = q0, first
         # The first frame's velocity needs the second frame; it is kept for the first step.
         self._pending: Pose | None = None
@@ -706,10 +709,8 @@ class Tracker:
         may be a heel strike or toe-off whose box corner dips a centimetre below the real foot).
         A live stream: minus its first frame's lowest corner.
         """
-        if isinstance(self.reference, MotionReference):
-            mo = self.reference.motion
-            n = min(mo.num_frames, int(round(PLACEMENT_S * self.config.fps)))
-            qs = motion_to_qpos(self.layout, mo.rotations[:n], mo.translations[:n])
+        if self._targets is not None:
+            qs = self._targets[:int(round(PLACEMENT_S * self.config.fps))]
         else:
             qs = q0[None]
         d = self._ref_data

@@ -491,7 +491,7 @@ def _rolled_past(model: FCRBM, rng, past: torch.Tensor, idx: np.ndarray, data: T
     rows = torch.nonzero(chosen).flatten()
     if len(rows) == 0:
         return past
-    seq = seq[rows].clone()
+    seq = seq[rows]   # advanced indexing: a copy, free to overwrite
     for s in range(r):
         c = model.conditioning(seq[:, s:s + N], z[rows, s])
         ph = torch.sigmoid(model.hidden_input(seq[:, s + N - 1], c))

@@ -25,7 +25,7 @@ from safetensors.torch import save_file
 
 from walknet.bvh import Skeleton
 from walknet.descriptor import LabelTable
-from walknet.fcrbm import FCRBM, FCRBMConfig, PARAMETER_NAMES, check_parameters
+from walknet.fcrbm import FCRBM, FCRBMConfig, GainBounds, PARAMETER_NAMES, check_parameters
 from walknet.features import FeatureSpec
 
 FORMAT = "walknet-checkpoint"
@@ -86,6 +86,9 @@ class Checkpoint:
     record:         the JSON-able training record (takes, frames, epochs, wall time, errors).
     train_state:    the trainer's JSON-able state (None once stripped for shipping) and
     train_tensors:  its tensors (momentum buffers, RNG state), opaque to this module.
+    gain_bounds:    the range of every context gain over the training descriptors
+                    (:class:`walknet.fcrbm.GainBounds`), which the generator keeps descriptors
+                    beyond the training labels within; None in files written before it existed.
     """
 
     fcrbm: FCRBMConfig
@@ -97,6 +100,7 @@ class Checkpoint:
     record: dict = field(default_factory=dict)
     train_state: dict | None = None
     train_tensors: dict[str, torch.Tensor] = field(default_factory=dict)
+    gain_bounds: GainBounds | None = None
 
     def __post_init__(self):
         cfg = self.fcrbm
@@ -111,6 +115,8 @@ class Checkpoint:
             raise CheckpointError(f"the neutral window has shape {self.neutral_window.shape}, "
                                   f"expected {(cfg.n_past, cfg.n_visible)}")
         check_parameters(cfg, self.params)
+        if self.gain_bounds is not None:
+            self.gain_bounds.check(cfg)
 
     def model(self) -> FCRBM:
         """A fresh FCRBM holding these weights (callers may train or move it freely)."""
@@ -127,7 +133,7 @@ class Checkpoint:
     def stripped(self) -> "Checkpoint":
         """A copy without the trainer's state: smaller, loads and generates, cannot be resumed."""
         return Checkpoint(self.fcrbm, self.params, self.skeleton, self.spec, self.table,
-                          self.neutral_window, dict(self.record))
+                          self.neutral_window, dict(self.record), gain_bounds=self.gain_bounds)
 
     # --- file format ----------------------------------------------------------------------------
 
@@ -137,6 +143,8 @@ class Checkpoint:
         out["neutral_window"] = torch.from_numpy(np.ascontiguousarray(self.neutral_window))
         for n, t in self.train_tensors.items():
             out[f"train.{n}"] = t.detach().contiguous()
+        if self.gain_bounds is not None:
+            out.update({f"bounds.{n}": t for n, t in self.gain_bounds.tensors().items()})
         return out
 
     def save(self, path) -> Path:
@@ -208,9 +216,14 @@ class Checkpoint:
         except (TypeError, ValueError) as e:
             raise bad(f"its metadata is inconsistent: {e}") from None
         train = {k[len("train."):]: t for k, t in tensors.items() if k.startswith("train.")}
+        bounds = {k[len("bounds."):]: t for k, t in tensors.items() if k.startswith("bounds.")}
+        try:
+            gain_bounds = GainBounds.from_tensors(bounds) if bounds else None
+        except KeyError as e:
+            raise bad(f"its gain bounds lack {e}") from None
         try:
             return cls(cfg, params, skeleton, spec, table, window, meta.get("record") or {},
-                       meta.get("train_state"), train)
+                       meta.get("train_state"), train, gain_bounds)
         except ValueError as e:
             raise bad(str(e)) from None
 

@@ -767,7 +767,7 @@ def check_stability(checkpoint, ranges: DataRanges, config: StabilityConfig = St
                 frozen += live < floor
     reseeds = np.asarray(gen.reseeds_per_agent)
     rows, table = [], [f"{'corner':<40}{'reseeds':>8}{'frozen':>8}{'out':>8}{'worst':>7}"
-                       f"{'speed':>7}{'live':>6}"]
+                       f"{'speed':>7}{'live':>6}{'held':>6}"]
     for i, d in enumerate(corners):
         fz, of = frozen[i] / max(windows, 1), out[i] / frames
         ok = reseeds[i] == 0 and nonfinite[i] == 0 and fz <= config.max_frozen \
@@ -776,14 +776,17 @@ def check_stability(checkpoint, ranges: DataRanges, config: StabilityConfig = St
                          nonfinite_frames=int(nonfinite[i]), frozen_fraction=float(fz),
                          out_of_range_fraction=float(of), worst_excess=float(worst[i]),
                          mean_speed=float(speed[i] / frames),
-                         liveliness=float(lively[i] / max(windows, 1)), passed=bool(ok)))
+                         liveliness=float(lively[i] / max(windows, 1)),
+                         gains_held=int(gen.bounded[i]), passed=bool(ok)))
         table.append(f"{_corner_name(d):<40}{reseeds[i]:>8d}{fz:>8.3f}{of:>8.3f}"
                      f"{worst[i]:>+7.2f}{speed[i] / frames:>7.2f}"
-                     f"{rows[-1]['liveliness'] / ranges.liveliness_median:>6.2f}")
+                     f"{rows[-1]['liveliness'] / ranges.liveliness_median:>6.2f}"
+                     f"{gen.bounded[i]:>6d}")
     table.append("frozen: fraction of windows frozen; out: fraction of frames out of range; "
                  "worst: largest excursion beyond the data's range, in units of that range "
                  "(< 0 inside); speed: mean root speed, m/s; live: mean liveliness over the "
-                 "data's median")
+                 "data's median; held: context gains held at their trained range "
+                 "(GeneratorConfig.bound_gains)")
     n_ok = sum(r["passed"] for r in rows)
     summary = (f"{n_ok} of {n} corners stable over {frames / gen.fps / 60:.2f} min "
                f"(re-seeds {int(reseeds.sum())}, non-finite frames {int(nonfinite.sum())}, "

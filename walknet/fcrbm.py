@@ -225,6 +225,59 @@ class FCRBM(nn.Module):
         return model
 
 
+class GainBounds(NamedTuple):
+    """The range each context gain took over the training contexts: ``lo`` and ``hi`` are Gains of
+    (F,), (F,), (F,), (D,), (H,) tensors (no batch axis), ``lo <= hi`` entrywise.
+
+    Every gain is linear in z, so a descriptor beyond the training labels (valence or arousal 0 or
+    4, or a combination no take has) drives some factors harder than training ever did; held
+    within these bounds, a factor still follows the descriptor until it reaches the largest value
+    training gave it. Measured on the shipped checkpoint (80 corners of the descriptor space, one
+    minute each): runaway re-seeds 2,336 unbounded, 550 bounded; descriptors inside the training
+    contexts are unchanged.
+    """
+
+    lo: Gains
+    hi: Gains
+
+    @classmethod
+    def of(cls, model: "FCRBM", z: torch.Tensor) -> "GainBounds":
+        """Bounds over the contexts z (n, K) (for example every distinct training descriptor)."""
+        if z.ndim != 2 or z.shape[0] == 0 or z.shape[1] != model.config.n_context:
+            raise ValueError(f"gain bounds need contexts of shape (n, {model.config.n_context}), "
+                             f"got {tuple(z.shape)}")
+        with torch.no_grad():
+            g = model.gains(z.to(torch.float32))
+        return cls(Gains(*(t.min(0).values for t in g)), Gains(*(t.max(0).values for t in g)))
+
+    def check(self, config: FCRBMConfig) -> None:
+        """Raise ValueError unless the shapes fit ``config`` and lo <= hi, all finite."""
+        F, D, H = config.n_factors, config.n_visible, config.n_hidden
+        for name, n, lo, hi in zip(Gains._fields, (F, F, F, D, H), self.lo, self.hi):
+            if tuple(lo.shape) != (n,) or tuple(hi.shape) != (n,):
+                raise ValueError(f"gain bounds {name!r} have shapes {tuple(lo.shape)} and "
+                                 f"{tuple(hi.shape)}, the config needs ({n},)")
+            if not (torch.isfinite(lo).all() and torch.isfinite(hi).all() and (lo <= hi).all()):
+                raise ValueError(f"gain bounds {name!r} must be finite with lo <= hi")
+
+    def apply(self, g: Gains) -> tuple[Gains, torch.Tensor]:
+        """Gains (B, ...) held within the bounds, and (B,) how many entries of each row moved."""
+        held = Gains(*(torch.minimum(torch.maximum(t, lo), hi)
+                       for t, lo, hi in zip(g, self.lo, self.hi)))
+        moved = sum((a != b).sum(-1) for a, b in zip(g, held))
+        return held, moved
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {f"{side}.{name}": t.detach().to(torch.float32).contiguous()
+                for side, gains in (("lo", self.lo), ("hi", self.hi))
+                for name, t in zip(Gains._fields, gains)}
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, torch.Tensor]) -> "GainBounds":
+        return cls(*(Gains(*(tensors[f"{side}.{name}"] for name in Gains._fields))
+                     for side in ("lo", "hi")))
+
+
 def check_parameters(config: FCRBMConfig, tensors: dict[str, torch.Tensor]) -> None:
     """Raise ValueError unless ``tensors`` holds every parameter, finite, in its configured
     shape."""

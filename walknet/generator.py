@@ -71,6 +71,15 @@ class GeneratorConfig:
                    assist (1.18 against 0.72 m g). Off: the root path is the integral of the
                    model's predicted velocities.
     lock:          the foot lock's thresholds.
+    bound_gains:   hold every context gain within the range the training descriptors gave it
+                   (the checkpoint's :class:`walknet.fcrbm.GainBounds`; files without them are
+                   unbounded). Inside the training contexts nothing changes; beyond them (valence
+                   or arousal 0 or 4, combinations no take has) a factor follows the descriptor
+                   until it reaches its trained extreme. On the shipped model: re-seeds over the 80
+                   corners of the descriptor space, one minute each, 2,336 unbounded and 550
+                   bounded (still no corner within the data's ranges for the minute); generated
+                   corner walks tracked under assist fall 43 times instead of 77 in 26 x 20 s
+                   (``benchmarks/results/generated_assist.txt``).
     """
 
     n_gibbs: int = 1
@@ -79,6 +88,7 @@ class GeneratorConfig:
     runaway_abs: float = 100.0
     foot_lock: bool = False
     lock: FootLockConfig = field(default_factory=FootLockConfig)
+    bound_gains: bool = True
 
     def __post_init__(self):
         if not isinstance(self.n_gibbs, int) or isinstance(self.n_gibbs, bool) or self.n_gibbs < 0:
@@ -131,11 +141,11 @@ class _Factored:
     """The FCRBM's own factored products, batched over agents with different descriptors: one
     (n, N*D) @ (N*D, 2F) product for both past projections."""
 
-    def __init__(self, model, z: torch.Tensor):
+    def __init__(self, model, U: torch.Tensor, gains):
         self.m = model
         self.F = model.config.n_factors
-        self.U = torch.cat([model.Au, model.Bu], dim=1).contiguous()
-        self.g = model.gains(z)
+        self.U = U  # torch.cat([Au, Bu], dim=1), built once per generator
+        self.g = gains
 
     def biases(self, past: torch.Tensor):
         g, m, F = self.g, self.m, self.F
@@ -231,6 +241,8 @@ class BatchGenerator:
         self._model = model
         with torch.inference_mode():
             self._basis = _CollapseBasis(model) if n_agents == 1 else None
+            self._U = torch.cat([model.Au, model.Bu], dim=1).contiguous()
+        self._bounds = ck.gain_bounds if self.config.bound_gains else None
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
         self._initial_window, self._starts, self._continues = self._seed(seed_window)
         self._planted = None
@@ -269,6 +281,7 @@ class BatchGenerator:
         self._last: list[Descriptor | None] = [None] * self.n_agents
         self._z = np.zeros((self.n_agents, self.table.size), dtype=np.float32)
         self._context = None
+        self.bounded = np.zeros(self.n_agents, dtype=int)
         self.reseeds = 0
         self.reseeds_per_agent = np.zeros(self.n_agents, dtype=int)
 
@@ -395,8 +408,13 @@ class BatchGenerator:
         if changed:
             with torch.inference_mode():
                 z = torch.from_numpy(self._z)
-                self._context = _Factored(self._model, z) if self._basis is None else \
-                    _Collapsed(self._basis, z)
+                gains = self._model.gains(z)
+                if self._bounds is not None:
+                    gains, moved = self._bounds.apply(gains)
+                    self.bounded = moved.numpy().astype(int)
+                # Held gains are no longer linear in z: the collapsed form cannot express them.
+                self._context = _Factored(self._model, self._U, gains) \
+                    if self._basis is None or self.bounded.any() else _Collapsed(self._basis, z)
 
     @torch.inference_mode()
     def _predict(self, window: torch.Tensor, frame: int) -> torch.Tensor:

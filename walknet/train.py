@@ -17,7 +17,7 @@ import platform
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -29,7 +29,7 @@ from walknet.bvh import Skeleton
 from walknet.checkpoint import (Checkpoint, CheckpointError, CheckpointMismatch, check_features,
                                 check_skeleton)
 from walknet.descriptor import Descriptor, LabelTable
-from walknet.fcrbm import FCRBM, FCRBMConfig, PARAMETER_NAMES
+from walknet.fcrbm import FCRBM, FCRBMConfig, GainBounds, PARAMETER_NAMES
 from walknet.features import FeatureSpec
 
 log = logging.getLogger(__name__)
@@ -223,6 +223,11 @@ class TrainingData:
             h.update(a.tobytes())
         return h.hexdigest()[:16]
 
+    def contexts(self) -> np.ndarray:
+        """(n, K) the distinct descriptors the windows are trained under (their current frames').
+        """
+        return np.unique(self.z[self.current], axis=0)
+
     def neutral_window(self) -> np.ndarray:
         """(n_past, D): a real window from the takes nearest the default descriptor (a straight,
         neutral walk), the one closest to their mean; a generator's neutral start."""
@@ -307,6 +312,16 @@ def train(data: TrainingData, out, config: TrainConfig = TrainConfig(),
                 on_batch)
 
 
+def with_gain_bounds(checkpoint: Checkpoint, data: TrainingData) -> Checkpoint:
+    """``checkpoint`` with the gain bounds of ``data``'s training contexts (what ``train`` writes;
+    for files saved before checkpoints carried them). ``data`` must be the data it was trained
+    on: its skeleton and feature layout are checked, its descriptors cannot be."""
+    check_skeleton(checkpoint.skeleton, data.skeleton, "the training data")
+    check_features(checkpoint.spec, data.spec, "the training data")
+    bounds = GainBounds.of(checkpoint.model(), torch.from_numpy(data.contexts()))
+    return replace(checkpoint, gain_bounds=bounds)
+
+
 def resume(data: TrainingData, out, epochs: int | None = None, progress: bool = True,
            on_batch: Callable[[int, int, float], None] | None = None) -> Checkpoint:
     """Continue the training saved in ``out`` on the same data, optionally to a new epoch count."""
@@ -345,6 +360,7 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
     params = dict(model.named_parameters())
     meta = {"data_fingerprint": data.fingerprint(), "n_windows": N, "config": config.to_dict()}
     neutral = data.neutral_window()
+    contexts = torch.from_numpy(data.contexts())
     affect = [data.table.valence_index, data.table.arousal_index]
     weights = None if not config.balance_affect else zone_weights(
         data.z[data.current][:, affect], config.balance_affect)
@@ -354,7 +370,8 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
         tensors = {f"momentum.{n}": m for n, m in momenta.items()}
         tensors["rng"] = rng.get_state()
         return Checkpoint(model.config, model.tensors(), data.skeleton, data.spec, data.table,
-                          neutral, record, {**meta, "position": state.to_dict()}, tensors)
+                          neutral, record, {**meta, "position": state.to_dict()}, tensors,
+                          GainBounds.of(model, contexts))
 
     bar = tqdm(total=config.epochs * n_batches, initial=min(state.epoch * n_batches + state.batch,
                config.epochs * n_batches), disable=not progress, unit="batch", dynamic_ncols=True)

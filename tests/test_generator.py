@@ -191,6 +191,7 @@ def test_the_shipped_checkpoint_loads_and_walks():
         pytest.skip(f"the shipped checkpoint {path} is absent")
     ck = Checkpoint.load(path)
     assert ck.train_state is None and ck.record["complete"] and ck.record["takes"] > 500
+    assert ck.gain_bounds is not None  # see walknet/data/LICENSE-checkpoint.md
     assert path.stat().st_size < 8e6
     gen = Generator(ck, rng=0)
     poses = walk(gen, Descriptor(), 90)
@@ -212,3 +213,90 @@ def test_the_shipped_checkpoint_turns_the_way_it_is_asked():
         walk(gen, Descriptor(direction=d), 90)
         turn[d] = np.degrees(gen.state.yaw - start)  # yaw grows turning left (about +Y)
     assert turn[0.6] < -45 and turn[-0.6] > 45
+
+
+# --- gain bounds: descriptors beyond the training labels ------------------------------------------
+
+BEYOND = Descriptor(valence=4.0, arousal=0.0, direction=1.0)
+
+
+def held_gains(gen):
+    """The context gains the generator runs on (its factored form's)."""
+    return gen._context.g
+
+
+def test_training_records_the_range_every_context_gain_took(ckpt):
+    from _model_helpers import synthetic_data
+    bounds = ckpt.gain_bounds
+    assert bounds is not None
+    g = ckpt.model().gains(torch.from_numpy(synthetic_data().contexts()))
+    for t, lo, hi in zip(g, bounds.lo, bounds.hi):
+        assert torch.all(t >= lo) and torch.all(t <= hi)
+        assert torch.allclose(t.min(0).values, lo) and torch.allclose(t.max(0).values, hi)
+    beyond = ckpt.model().gains(torch.from_numpy(BEYOND.to_vector(ckpt.table)[None]).float())
+    assert bounds.apply(beyond)[1].item() > 0
+
+
+def test_a_descriptor_inside_the_training_contexts_walks_as_without_bounds(ckpt):
+    bounded = Generator(ckpt, rng=3)
+    free = Generator(ckpt, rng=3, config=GeneratorConfig(bound_gains=False))
+    for _ in range(20):
+        a, b = bounded.step(Descriptor()), free.step(Descriptor())
+        np.testing.assert_array_equal(a.rotations, b.rotations)
+    assert bounded._batch.bounded.tolist() == [0]
+
+
+def test_a_descriptor_beyond_the_training_labels_is_held_at_the_trained_range(ckpt):
+    bounded = BatchGenerator(ckpt, 1, rng=3)
+    free = BatchGenerator(ckpt, 1, rng=3, config=GeneratorConfig(bound_gains=False))
+    for _ in range(20):
+        a, b = bounded.step([BEYOND]), free.step([BEYOND])
+    assert bounded.bounded[0] > 0 and free.bounded[0] == 0
+    assert not np.allclose(a[0].rotations, b[0].rotations)
+    lo, hi = ckpt.gain_bounds
+    for t, l, h in zip(held_gains(bounded), lo, hi):
+        assert torch.all(t >= l) and torch.all(t <= h)
+    # one agent (collapsed products, factored once held) and a batch still agree
+    batch = BatchGenerator(ckpt, 2, rng=[3, 4])
+    single = BatchGenerator(ckpt, 1, rng=3)
+    for _ in range(20):
+        together, alone = batch.step([BEYOND, Descriptor()]), single.step([BEYOND])
+        np.testing.assert_allclose(together[0].rotations, alone[0].rotations, atol=1e-4)
+    assert batch.bounded.tolist()[1] == 0 and batch.bounded[0] == single.bounded[0] > 0
+
+
+def test_gain_bounds_survive_a_save_and_files_without_them_run_unbounded(ckpt, tmp_path):
+    from dataclasses import replace
+    back = Checkpoint.load(ckpt.save(tmp_path / "b.safetensors"))
+    for a, b in zip(back.gain_bounds.lo + back.gain_bounds.hi, ckpt.gain_bounds.lo + ckpt.gain_bounds.hi):
+        assert torch.equal(a, b)
+    assert back.stripped().gain_bounds is not None
+    old = Checkpoint.load(replace(ckpt, gain_bounds=None).save(tmp_path / "old.safetensors"))
+    assert old.gain_bounds is None
+    gen = BatchGenerator(old, 1, rng=0)
+    gen.step([BEYOND])
+    assert gen.bounded[0] == 0
+
+
+def test_inconsistent_gain_bounds_are_refused(ckpt):
+    from dataclasses import replace
+    from walknet.checkpoint import CheckpointError
+    from walknet.fcrbm import GainBounds
+    lo, hi = ckpt.gain_bounds
+    with pytest.raises((CheckpointError, ValueError), match="lo <= hi"):
+        replace(ckpt, gain_bounds=GainBounds(hi._replace(gW=hi.gW + 1), hi))
+    with pytest.raises((CheckpointError, ValueError), match="shapes"):
+        replace(ckpt, gain_bounds=GainBounds(lo._replace(a_z=lo.a_z[:-1]), hi))
+
+
+def test_older_checkpoints_get_bounds_from_their_training_data_only(ckpt):
+    from dataclasses import replace
+    from walknet.train import with_gain_bounds
+    from _model_helpers import synthetic_data
+    again = with_gain_bounds(replace(ckpt, gain_bounds=None), synthetic_data())
+    for a, b in zip(again.gain_bounds.lo, ckpt.gain_bounds.lo):
+        assert torch.allclose(a, b)
+    other = synthetic_data(seconds=2.0)
+    other_spec = replace(other, spec=replace(other.spec, std=other.spec.std * 2))
+    with pytest.raises(CheckpointMismatch):
+        with_gain_bounds(ckpt, other_spec)

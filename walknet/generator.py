@@ -78,8 +78,10 @@ class GeneratorConfig:
                    until it reaches its trained extreme. On the shipped model: re-seeds over the 80
                    corners of the descriptor space, one minute each, 2,336 unbounded and 550
                    bounded (still no corner within the data's ranges for the minute); generated
-                   corner walks tracked under assist fall 43 times instead of 77 in 26 x 20 s
-                   (``benchmarks/results/generated_assist.txt``).
+                   corner walks tracked under assist fall 42 times instead of 77 in 26 x 20 s
+                   (``benchmarks/results/generated_assist.txt``). A single agent whose gains are
+                   held steps in the factored form, not the collapsed one (held gains are not
+                   linear in z): about twice the time per frame.
     """
 
     n_gibbs: int = 1

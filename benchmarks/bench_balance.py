@@ -288,14 +288,14 @@ class _Scripted:
 
 
 def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "balance",
-                  checkpoint: Path | None = None) -> None:
+                  checkpoint: Path | None = None, bound_gains: bool = False) -> None:
     """``mode`` on a checkpoint's walks (see the module docstring)."""
     from walknet.bvh import Motion
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
-    from walknet.generator import Generator
+    from walknet.generator import Generator, GeneratorConfig
 
     ck = Checkpoint.load(checkpoint or default_checkpoint_path())
-    gen = Generator(ck)
+    gen = Generator(ck, config=GeneratorConfig(bound_gains=bound_gains))
     model = find_model(gen.skeleton) or build_humanoid(gen.skeleton, None, None)
     model = str(model) if isinstance(model, Path) else model
     print(f"generated walks of {checkpoint or 'the shipped checkpoint'}, {seconds:g} s each, "
@@ -357,6 +357,8 @@ def main(argv=None) -> int:
                     help="with --generated: the checkpoint (default the shipped one)")
     ap.add_argument("--foot-lock", action="store_true",
                     help="balance mode with the foot-lock reference repair")
+    ap.add_argument("--bound-gains", action="store_true",
+                    help="with --generated: GeneratorConfig(bound_gains=True)")
     args = ap.parse_args(argv)
     global FOOT_LOCK
     FOOT_LOCK = args.foot_lock
@@ -367,7 +369,8 @@ def main(argv=None) -> int:
     except ValueError:
         ap.error(f"--hz takes comma-separated HZ or HZ/KP/KD, got {args.hz!r}")
     if args.generated:
-        run_generated(args.seconds, args.stream, rates[0], args.mode, args.checkpoint)
+        run_generated(args.seconds, args.stream, rates[0], args.mode, args.checkpoint,
+                      args.bound_gains)
         return 0
     if args.table:
         run_table(args.table, args.push, rates[0])

@@ -238,8 +238,8 @@ def test_training_records_the_range_every_context_gain_took(ckpt):
 
 
 def test_a_descriptor_inside_the_training_contexts_walks_as_without_bounds(ckpt):
-    bounded = Generator(ckpt, rng=3)
-    free = Generator(ckpt, rng=3, config=GeneratorConfig(bound_gains=False))
+    bounded = Generator(ckpt, rng=3, config=GeneratorConfig(bound_gains=True))
+    free = Generator(ckpt, rng=3)
     for _ in range(20):
         a, b = bounded.step(Descriptor()), free.step(Descriptor())
         np.testing.assert_array_equal(a.rotations, b.rotations)
@@ -247,8 +247,8 @@ def test_a_descriptor_inside_the_training_contexts_walks_as_without_bounds(ckpt)
 
 
 def test_a_descriptor_beyond_the_training_labels_is_held_at_the_trained_range(ckpt):
-    bounded = BatchGenerator(ckpt, 1, rng=3)
-    free = BatchGenerator(ckpt, 1, rng=3, config=GeneratorConfig(bound_gains=False))
+    bounded = BatchGenerator(ckpt, 1, rng=3, config=GeneratorConfig(bound_gains=True))
+    free = BatchGenerator(ckpt, 1, rng=3)  # unbounded by default
     for _ in range(20):
         a, b = bounded.step([BEYOND]), free.step([BEYOND])
     assert bounded.bounded[0] > 0 and free.bounded[0] == 0
@@ -257,8 +257,8 @@ def test_a_descriptor_beyond_the_training_labels_is_held_at_the_trained_range(ck
     for t, l, h in zip(held_gains(bounded), lo, hi):
         assert torch.all(t >= l) and torch.all(t <= h)
     # one agent (collapsed products, factored once held) and a batch still agree
-    batch = BatchGenerator(ckpt, 2, rng=[3, 4])
-    single = BatchGenerator(ckpt, 1, rng=3)
+    batch = BatchGenerator(ckpt, 2, rng=[3, 4], config=GeneratorConfig(bound_gains=True))
+    single = BatchGenerator(ckpt, 1, rng=3, config=GeneratorConfig(bound_gains=True))
     for _ in range(20):
         together, alone = batch.step([BEYOND, Descriptor()]), single.step([BEYOND])
         np.testing.assert_allclose(together[0].rotations, alone[0].rotations, atol=1e-4)
@@ -273,7 +273,7 @@ def test_gain_bounds_survive_a_save_and_files_without_them_run_unbounded(ckpt, t
     assert back.stripped().gain_bounds is not None
     old = Checkpoint.load(replace(ckpt, gain_bounds=None).save(tmp_path / "old.safetensors"))
     assert old.gain_bounds is None
-    gen = BatchGenerator(old, 1, rng=0)
+    gen = BatchGenerator(old, 1, rng=0, config=GeneratorConfig(bound_gains=True))
     gen.step([BEYOND])
     assert gen.bounded[0] == 0
 

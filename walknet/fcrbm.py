@@ -232,9 +232,8 @@ class GainBounds(NamedTuple):
     Every gain is linear in z, so a descriptor beyond the training labels (valence or arousal 0 or
     4, or a combination no take has) drives some factors harder than training ever did; held
     within these bounds, a factor still follows the descriptor until it reaches the largest value
-    training gave it. Measured on the shipped checkpoint (80 corners of the descriptor space, one
-    minute each): runaway re-seeds 2,336 unbounded, 550 bounded; descriptors inside the training
-    contexts are unchanged.
+    training gave it (``GeneratorConfig.bound_gains``, which gives the measured trade-off: fewer
+    runaways, more frozen figures).
     """
 
     lo: Gains

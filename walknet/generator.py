@@ -75,13 +75,16 @@ class GeneratorConfig:
                    (the checkpoint's :class:`walknet.fcrbm.GainBounds`; files without them are
                    unbounded). Inside the training contexts nothing changes; beyond them (valence
                    or arousal 0 or 4, combinations no take has) a factor follows the descriptor
-                   until it reaches its trained extreme. On the shipped model: re-seeds over the 80
-                   corners of the descriptor space, one minute each, 2,336 unbounded and 550
-                   bounded (still no corner within the data's ranges for the minute); generated
-                   corner walks tracked under assist fall 42 times instead of 77 in 26 x 20 s
-                   (``benchmarks/results/generated_assist.txt``). A single agent whose gains are
-                   held steps in the factored form, not the collapsed one (held gains are not
-                   linear in z): about twice the time per frame.
+                   until it reaches its trained extreme. Off by default, because on the shipped
+                   model it trades runaways for frozen figures: over the 80 corners of the
+                   descriptor space, one minute each, re-seeds fall from 2,336 to 550 and the
+                   corners that re-seed from 78 to 48, but those that freeze rise from 2 to 29
+                   (mean liveliness 0.24 -> 0.12 rad); none stays within the data's ranges either
+                   way. Generated corner walks tracked under assist fall 42 times instead of 77 in
+                   26 x 20 s, 12 instead of 14 of them without a fall
+                   (``benchmarks/results/generated_assist_bounded.txt``). A single agent whose
+                   gains are held steps in the factored form, not the collapsed one (held gains
+                   are not linear in z): about twice the time per frame.
     """
 
     n_gibbs: int = 1
@@ -90,7 +93,7 @@ class GeneratorConfig:
     runaway_abs: float = 100.0
     foot_lock: bool = False
     lock: FootLockConfig = field(default_factory=FootLockConfig)
-    bound_gains: bool = True
+    bound_gains: bool = False
 
     def __post_init__(self):
         if not isinstance(self.n_gibbs, int) or isinstance(self.n_gibbs, bool) or self.n_gibbs < 0:

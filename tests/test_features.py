@@ -275,6 +275,23 @@ def test_feature_spec_drops_constant_columns_and_normalises_the_rest():
     assert np.allclose(x.mean(0), 0.0, atol=1e-9) and np.allclose(x.std(0), 1.0)
 
 
+def test_columns_that_barely_move_are_fixed_at_their_mean_but_root_rates_are_kept():
+    raws, cols, _ = fitted()
+    jitter, steady = col(cols, "Toes_L.rot_x"), col(cols, "root.vel_x")
+    rng = np.random.default_rng(0)
+    raws = [r.copy() for r in raws]
+    for r in raws:
+        r[:, jitter] += 1e-3 * rng.standard_normal(len(r))   # 0.06 degrees: no visible motion
+        r[:, steady] = 0.3 + 1e-4 * rng.standard_normal(len(r))  # a steady but real sidestep
+    spec = FeatureSpec.fit(raws, synthetic_skeleton(), cols, 30.0)
+    assert not spec.keep[jitter] and spec.keep[steady]
+    back = spec.decode(spec.encode(raws[0]))
+    assert np.ptp(back[:, jitter]) < 1e-9                      # written back as one value
+    assert np.abs(back[:, jitter] - raws[0][:, jitter]).max() < 6e-3  # within the jitter
+    assert np.abs(back[:, steady] - raws[0][:, steady]).max() < 1e-9
+    assert FeatureSpec.fit(raws, synthetic_skeleton(), cols, 30.0, tol=1e-6).keep[jitter]
+
+
 def test_decode_inverts_encode_including_removed_columns():
     raws, cols, spec = fitted()
     assert np.abs(spec.decode(spec.encode(raws[1])) - raws[1]).max() < 1e-9

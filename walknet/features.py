@@ -502,6 +502,18 @@ class PoseDecoder:
 # Normalisation
 
 
+# A column that spreads less than this over the takes (metres, radians) shows no motion, and
+# normalised to unit variance it becomes a feature the model must predict as precisely as a
+# thigh's swing. On Bandai: a bone-offset channel (LowerLeg_R.pos_z) differing between takes by
+# 1e-5 m and ten off-axis knee, toe and clavicle angles spreading under 0.6 degrees. Modelled,
+# they carried the runaways of the valence-3 zones (proud, happy: a re-seed every 13-15 s, led
+# by that offset channel at 40 standard deviations); fixed at their means, no zone of the
+# labels' range re-seeds in a minute (walknet/data/LICENSE-checkpoint.md).
+MIN_FEATURE_STD = 1e-2
+# The root's rates are the walk's motion itself, whatever their spread.
+ROOT_RATES = ("root.vel_x", "root.vel_z", "root.yaw_rate")
+
+
 @dataclass
 class FeatureSpec:
     """Which raw columns the model sees and how they are normalised.
@@ -562,9 +574,10 @@ class FeatureSpec:
 
     @classmethod
     def fit(cls, raws: list[np.ndarray], skeleton: Skeleton, columns: list[str], fps: float,
-            tol: float = 1e-6, relative: bool = True) -> "FeatureSpec":
-        """Statistics over all frames of ``raws``; columns whose std is below ``tol`` (metres,
-        radians, per second) are removed and remembered by their mean. ``relative``: rotations
+            tol: float = MIN_FEATURE_STD, relative: bool = True) -> "FeatureSpec":
+        """Statistics over all frames of ``raws``; pose columns (positions, rotations, the root's
+        height) whose std is below ``tol`` (metres, radians) and root-rate columns (velocities,
+        yaw rate) that are constant (std under 1e-6) are removed and remembered by their mean. ``relative``: rotations
         are taken relative to their mean orientation over the takes (see ``reference``)."""
         if not raws:
             raise ValueError("FeatureSpec.fit needs at least one take")
@@ -582,7 +595,8 @@ class FeatureSpec:
             data = compose_rotations(data, groups, reference, inverse=True)
         mean = data.mean(0)
         std = data.std(0)
-        keep = std >= tol
+        rates = np.isin(columns, ROOT_RATES)
+        keep = std >= np.where(rates, 1e-6, tol)
         if not keep.any():
             raise ValueError("FeatureSpec.fit: every column is constant over the takes")
         log.debug("features: %d of %d raw columns kept", keep.sum(), len(columns))

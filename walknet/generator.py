@@ -77,12 +77,10 @@ class GeneratorConfig:
                    or arousal 0 or 4, combinations no take has) a factor follows the descriptor
                    until it reaches its trained extreme. Off by default, because on the shipped
                    model it trades runaways for frozen figures: over the 80 corners of the
-                   descriptor space, one minute each, re-seeds fall from 2,336 to 550 and the
-                   corners that re-seed from 78 to 48, but those that freeze rise from 2 to 29
-                   (mean liveliness 0.24 -> 0.12 rad); none stays within the data's ranges either
-                   way. Generated corner walks tracked under assist fall 42 times instead of 77 in
-                   26 x 20 s, 12 instead of 14 of them without a fall
-                   (``benchmarks/results/generated_assist_bounded.txt``). A single agent whose
+                   descriptor space, one minute each, re-seeds fall from 1,921 to 314 and the
+                   corners that re-seed from 79 to 30, but those that freeze rise from 2 to 45
+                   (mean liveliness 0.27 -> 0.08 rad); none stays within the data's ranges either
+                   way (walknet/data/LICENSE-checkpoint.md). A single agent whose
                    gains are held steps in the factored form, not the collapsed one (held gains
                    are not linear in z): about twice the time per frame.
     """

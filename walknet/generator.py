@@ -51,7 +51,7 @@ class GeneratorConfig:
 
     n_gibbs:       sampled Gibbs iterations per frame before the final mean-field pass. 1 by
                    choice: more iterations only raise the one-step error on unseen takes (on the
-                   shipped model 0.53 at 0, 0.62 at 1, 0.77 at 100; corner rollouts alike at every
+                   shipped model 0.42 at 0, 0.48 at 1, 0.50 at 100; corner rollouts alike at every
                    setting, ``benchmarks/results/generation.txt``), and 1 is the fewest that
                    still samples the hidden units, so that different seeds give different walks
                    and a crowd does not move in lockstep; each iteration costs two small matrix

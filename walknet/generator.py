@@ -59,13 +59,16 @@ class GeneratorConfig:
     sample_hidden: sample the hidden units in those iterations (False: all mean-field, a
                    deterministic walk whatever the seed).
     runaway_rms:   a frame whose RMS over its normalised features exceeds this is a runaway
-                   (recorded Bandai frames reach 5.9).
+                   (recorded Bandai frames reach 3.6 in the shipped model's features, 5.9 with
+                   the near-constant columns the earlier one kept).
     runaway_abs:   so is a frame with any one feature beyond this many standard deviations.
-                   Recorded frames reach 45 (toe and knee off-axis angles have a tiny spread), so
-                   a per-feature bound near 8 would re-seed 1.8% of real frames.
+                   Recorded frames reach 16 (a forearm's twist), 45 with the earlier features
+                   (toe and knee off-axis angles of tiny spread), so a per-feature bound near 8
+                   would re-seed real frames.
     foot_lock:     shift the root so a planted foot stays put (:mod:`walknet.footlock`). Off by
-                   default: on the shipped model it cuts a neutral walk's kinematic foot sliding
-                   from 23 to 6 cm/s, but the root then inherits the legs' frame-to-frame
+                   default: on the earlier shipped model (68 features) it cut a neutral walk's
+                   kinematic foot sliding from 23 to 6 cm/s, but the root then inherits the legs'
+                   frame-to-frame
                    jitter (planar acceleration 11.4 m/s^2 RMS against 2.7 without and 3.3 in
                    recorded walks), and a physics tracker following it needs 1.6 times the
                    assist (1.18 against 0.72 m g). Off: the root path is the integral of the

@@ -245,9 +245,15 @@ class GainBounds(NamedTuple):
         if z.ndim != 2 or z.shape[0] == 0 or z.shape[1] != model.config.n_context:
             raise ValueError(f"gain bounds need contexts of shape (n, {model.config.n_context}), "
                              f"got {tuple(z.shape)}")
+        lo = hi = None
         with torch.no_grad():
-            g = model.gains(z.to(torch.float32))
-        return cls(Gains(*(t.min(0).values for t in g)), Gains(*(t.max(0).values for t in g)))
+            # In chunks: Bandai has 104,776 distinct training descriptors, 0.6 GB of gains at once.
+            for chunk in z.to(torch.float32).split(8192):
+                g = model.gains(chunk)
+                a, b = [t.min(0).values for t in g], [t.max(0).values for t in g]
+                lo = a if lo is None else [torch.minimum(x, y) for x, y in zip(lo, a)]
+                hi = b if hi is None else [torch.maximum(x, y) for x, y in zip(hi, b)]
+        return cls(Gains(*lo), Gains(*hi))
 
     def check(self, config: FCRBMConfig) -> None:
         """Raise ValueError unless the shapes fit ``config`` and lo <= hi, all finite."""

@@ -68,9 +68,8 @@ class GeneratorConfig:
     foot_lock:     shift the root so a planted foot stays put (:mod:`walknet.footlock`). Off by
                    default: on the earlier shipped model (68 features) it cut a neutral walk's
                    kinematic foot sliding from 23 to 6 cm/s, but the root then inherits the legs'
-                   frame-to-frame
-                   jitter (planar acceleration 11.4 m/s^2 RMS against 2.7 without and 3.3 in
-                   recorded walks), and a physics tracker following it needs 1.6 times the
+                   frame-to-frame jitter (planar acceleration 11.4 m/s^2 RMS against 2.7 without
+                   and 3.3 in recorded walks), and a physics tracker following it needs 1.6 times the
                    assist (1.18 against 0.72 m g). Off: the root path is the integral of the
                    model's predicted velocities.
     lock:          the foot lock's thresholds.
@@ -83,9 +82,9 @@ class GeneratorConfig:
                    descriptor space, one minute each, re-seeds fall from 1,921 to 314 and the
                    corners that re-seed from 79 to 30, but those that freeze rise from 2 to 45
                    (mean liveliness 0.27 -> 0.08 rad); none stays within the data's ranges either
-                   way (walknet/data/LICENSE-checkpoint.md). A single agent whose
-                   gains are held steps in the factored form, not the collapsed one (held gains
-                   are not linear in z): about twice the time per frame.
+                   way (walknet/data/LICENSE-checkpoint.md). A single agent whose gains are held
+                   steps in the factored form, not the collapsed one (held gains are not linear
+                   in z): about twice the time per frame.
     """
 
     n_gibbs: int = 1

@@ -1,8 +1,9 @@
 """Foot lock: a generated root path that follows the planted foot instead of gliding over it.
 
-The FCRBM predicts the root's floor velocity as three of its 68 features, loosely coupled to the
-legs' phase: on the shipped model a neutral walk's stance foot slides at a median 0.35 m/s, where
-recorded Bandai walks slide at 0.02 m/s. The legs themselves step; it is the root that glides.
+The FCRBM predicts the root's floor velocity as three of its features, loosely coupled to the
+legs' phase: on the shipped model a neutral walk's stance foot slides at a median 0.24 m/s, where
+recorded Bandai walks slide at 0.01 m/s (``benchmarks/results/walks.txt``). The legs themselves
+step; it is the root that glides.
 
 The lock moves the root, never a joint: each frame, every foot point (ankle and toe joints) gets
 a weight for "this point is planted", and the root's floor position is shifted by minus the

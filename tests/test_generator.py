@@ -300,3 +300,16 @@ def test_older_checkpoints_get_bounds_from_their_training_data_only(ckpt):
     other_spec = replace(other, spec=replace(other.spec, std=other.spec.std * 2))
     with pytest.raises(CheckpointMismatch):
         with_gain_bounds(ckpt, other_spec)
+
+
+def test_the_shipped_checkpoint_walks_every_zone_of_the_labels_range_without_a_reseed():
+    # The earlier file re-seeded the proud, happy and calm zones every 13-15 s (near-constant
+    # feature columns ran away; see walknet.features.MIN_FEATURE_STD).
+    path = default_checkpoint_path()
+    if not path.exists():
+        pytest.skip(f"the shipped checkpoint {path} is absent")
+    zones = [Descriptor(valence=v, arousal=a) for v in (1.0, 2.0, 3.0) for a in (1.0, 2.0, 3.0)]
+    gen = BatchGenerator(Checkpoint.load(path), len(zones), rng=0)
+    for _ in range(20 * 30):
+        gen.step(zones)
+    assert gen.reseeds_per_agent.tolist() == [0] * len(zones)

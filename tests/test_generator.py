@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import copy
 import logging
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -266,7 +267,6 @@ def test_a_descriptor_beyond_the_training_labels_is_held_at_the_trained_range(ck
 
 
 def test_gain_bounds_survive_a_save_and_files_without_them_run_unbounded(ckpt, tmp_path):
-    from dataclasses import replace
     back = Checkpoint.load(ckpt.save(tmp_path / "b.safetensors"))
     for a, b in zip(back.gain_bounds.lo + back.gain_bounds.hi, ckpt.gain_bounds.lo + ckpt.gain_bounds.hi):
         assert torch.equal(a, b)
@@ -279,7 +279,6 @@ def test_gain_bounds_survive_a_save_and_files_without_them_run_unbounded(ckpt, t
 
 
 def test_inconsistent_gain_bounds_are_refused(ckpt):
-    from dataclasses import replace
     from walknet.checkpoint import CheckpointError
     from walknet.fcrbm import GainBounds
     lo, hi = ckpt.gain_bounds
@@ -290,7 +289,6 @@ def test_inconsistent_gain_bounds_are_refused(ckpt):
 
 
 def test_older_checkpoints_get_bounds_from_their_training_data_only(ckpt):
-    from dataclasses import replace
     from walknet.train import with_gain_bounds
     from _model_helpers import synthetic_data
     again = with_gain_bounds(replace(ckpt, gain_bounds=None), synthetic_data())

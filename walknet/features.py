@@ -510,8 +510,9 @@ class PoseDecoder:
 # by that offset channel at 40 standard deviations); fixed at their means, no zone of the
 # labels' range re-seeds in a minute (walknet/data/LICENSE-checkpoint.md).
 MIN_FEATURE_STD = 1e-2
-# The root's rates are the walk's motion itself, whatever their spread.
+# The root's rates are the walk's motion itself: removed only when constant (std under this).
 ROOT_RATES = ("root.vel_x", "root.vel_z", "root.yaw_rate")
+CONSTANT_STD = 1e-6
 
 
 @dataclass
@@ -577,8 +578,9 @@ class FeatureSpec:
             tol: float = MIN_FEATURE_STD, relative: bool = True) -> "FeatureSpec":
         """Statistics over all frames of ``raws``; pose columns (positions, rotations, the root's
         height) whose std is below ``tol`` (metres, radians) and root-rate columns (velocities,
-        yaw rate) that are constant (std under 1e-6) are removed and remembered by their mean. ``relative``: rotations
-        are taken relative to their mean orientation over the takes (see ``reference``)."""
+        yaw rate) that are constant (std under ``CONSTANT_STD``) are removed and remembered by
+        their mean. ``relative``: rotations are taken relative to their mean orientation over
+        the takes (see ``reference``)."""
         if not raws:
             raise ValueError("FeatureSpec.fit needs at least one take")
         widths = {np.shape(r)[-1] for r in raws}
@@ -596,7 +598,7 @@ class FeatureSpec:
         mean = data.mean(0)
         std = data.std(0)
         rates = np.isin(columns, ROOT_RATES)
-        keep = std >= np.where(rates, 1e-6, tol)
+        keep = std >= np.where(rates, CONSTANT_STD, tol)
         if not keep.any():
             raise ValueError("FeatureSpec.fit: every column is constant over the takes")
         log.debug("features: %d of %d raw columns kept", keep.sum(), len(columns))

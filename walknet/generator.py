@@ -413,13 +413,16 @@ class BatchGenerator:
         if changed:
             with torch.inference_mode():
                 z = torch.from_numpy(self._z)
-                gains = self._model.gains(z)
+                gains = None
                 if self._bounds is not None:
-                    gains, moved = self._bounds.apply(gains)
+                    gains, moved = self._bounds.apply(self._model.gains(z))
                     self.bounded = moved.numpy().astype(int)
                 # Held gains are no longer linear in z: the collapsed form cannot express them.
-                self._context = _Factored(self._model, self._U, gains) \
-                    if self._basis is None or self.bounded.any() else _Collapsed(self._basis, z)
+                if self._basis is not None and not self.bounded.any():
+                    self._context = _Collapsed(self._basis, z)
+                else:
+                    self._context = _Factored(self._model, self._U,
+                                              self._model.gains(z) if gains is None else gains)
 
     @torch.inference_mode()
     def _predict(self, window: torch.Tensor, frame: int) -> torch.Tensor:

@@ -260,29 +260,50 @@ def _cached_basis(x: float, y: float, z: float, mu: float, sides: int) -> np.nda
 
 
 class Rows:
-    """Weighted least-squares rows ``sqrt(w) (A_a a + A_l lam - b)`` gathered block by block."""
+    """Weighted least-squares rows ``sqrt(w) (A_a a + A_l lam - b)`` gathered block by block.
+
+    Each block is scaled as it is added (callers reuse their Jacobian buffers) and the blocks
+    are copied once into the stacked arrays; missing parts stay zero without being built.
+    """
 
     def __init__(self, nv: int, k: int):
         self.nv, self.k = nv, k
-        self._a, self._l, self._b = [], [], []
+        self._blocks: list = []
+        self._r = 0
 
     def add(self, weight, A_a: np.ndarray | None, b: np.ndarray,
             lam: np.ndarray | None = None) -> None:
         """weight: scalar or one per row; A_a (r, nv) or None (zeros); lam (r, k) or None."""
-        b = np.asarray(b, dtype=float)
-        r = len(b)
         if np.ndim(weight) == 0:
-            s = math.sqrt(weight)
-            self._a.append(s * A_a if A_a is not None else np.zeros((r, self.nv)))
-            self._l.append(s * lam if lam is not None else np.zeros((r, self.k)))
+            s = col = math.sqrt(weight)
         else:
             s = np.sqrt(np.asarray(weight, dtype=float))
-            self._a.append(s[:, None] * A_a if A_a is not None else np.zeros((r, self.nv)))
-            self._l.append(s[:, None] * lam if lam is not None else np.zeros((r, self.k)))
-        self._b.append(s * b)
+            col = s[:, None]
+        b = s * np.asarray(b, dtype=float)
+        self._blocks.append((self._r, None if A_a is None else col * A_a,
+                             None if lam is None else col * lam, b))
+        self._r += len(b)
 
     def stacked(self):
-        return np.vstack(self._a), np.vstack(self._l), np.concatenate(self._b)
+        """(A_a (r, nv), A_l (r, k), b (r,)), every block's rows scaled by sqrt(weight)."""
+        r = self._r
+        A, L, B = np.zeros((r, self.nv)), np.zeros((r, self.k)), np.empty(r)
+        for i, A_a, lam, b in self._blocks:
+            j = i + len(b)
+            if A_a is not None:
+                A[i:j] = A_a
+            if lam is not None:
+                L[i:j] = lam
+            B[i:j] = b
+        return A, L, B
+
+
+def cross_rows(r: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(n, 3, s) cross products r[i] x B[i, :, j] of r (n, 3) with the columns of B (n, 3, s)
+    (np.cross over an inner axis costs more than the whole QP solve at these sizes)."""
+    rx, ry, rz = r[:, 0, None], r[:, 1, None], r[:, 2, None]
+    bx, by, bz = B[:, 0], B[:, 1], B[:, 2]
+    return np.stack([ry * bz - rz * by, rz * bx - rx * bz, rx * by - ry * bx], axis=1)
 
 
 def pd_acceleration(qerr: np.ndarray, verr: np.ndarray, a_ref: np.ndarray, kp, kd) -> np.ndarray:
@@ -424,18 +445,20 @@ class BalanceController:
 
     # ---- one solve
 
-    def solve(self, data: mujoco.MjData, ref: ReferenceState) -> bool:
+    def solve(self, data: mujoco.MjData, ref: ReferenceState, current: bool = False) -> bool:
         """Solve the QP at ``data``'s state; on success the plan holds until the next solve.
 
+        current: the caller has just run ``mj_step1`` (or ``mj_forward``) on this state, so its
+        kinematics, inertia, contacts and bias forces are up to date. Otherwise (after
+        ``mj_step`` they describe the state before the step) they are recomputed first.
         Returns whether the solve succeeded; a failure (counted in ``stats``, logged) makes the
         plan a PD step toward ``ref`` until the next solve.
         """
         t0 = time.perf_counter()
         cfg = self.config
         m, nv = self.model, self.nv
-        # After mj_step the derived quantities (kinematics, inertia, contacts) still describe the
-        # state before the step; bring them to the current one.
-        mujoco.mj_forward(m, data)
+        if not current:
+            mujoco.mj_forward(m, data)
         mujoco.mj_subtreeVel(m, data)
         mujoco.mj_fullM(m, data, self._M)
         M = self._M
@@ -455,7 +478,7 @@ class BalanceController:
         # Contact forces: per contact, the pyramid's edges B; G maps lam to generalised forces.
         B = pyramid_basis_batch(normal, cfg.friction, cfg.sides)           # (nc, 3, sides)
         Fsum = B.transpose(1, 0, 2).reshape(3, k)
-        Mom = np.cross((pos - com)[:, :, None], B, axis=1).transpose(1, 0, 2).reshape(3, k)
+        Mom = cross_rows(pos - com, B).transpose(1, 0, 2).reshape(3, k)
         G = np.zeros((nv, k))
         rows = Rows(nv, k)
         jacp, jacdot = self._jac[:3], self._jacdot[:3]
@@ -829,7 +852,7 @@ class BalanceTracking:
     def __call__(self, model, data, q_target, v_target) -> None:
         t = self._frame_t + self._i * model.opt.timestep
         if self._sub % self.every == 0:
-            self.controller.solve(data, self.reference_at(t))
+            self.controller.solve(data, self.reference_at(t), current=True)  # after mj_step1
         data.qfrc_applied[6:] = self.controller.torque(data)
         self._sub += 1
         self._i += 1

@@ -11,6 +11,12 @@ For a fixed ``lam`` the optimal ``a`` is affine in ``lam`` (one KKT solve with k
 sides), so substituting it leaves a k-variable QP with bounds only: exact, and far smaller than
 the full program. That small QP goes to a casadi ``conic`` solver built once per contact count
 (a fixed sparsity each) and warm-started from the previous solution of the same size.
+
+Speed matters here (the balance mode solves this 100 times per simulated second). The reduced
+Hessian and gradient come from the KKT solution's multipliers instead of the reduced rows (see
+:func:`reduced_objective`), and the solver is called through casadi's zero-copy buffers
+(``Function.buffer``) on preallocated arrays: the keyword call converts every argument to a
+``DM`` first, which took 140 of its 150 microseconds for 20 variables.
 """
 from __future__ import annotations
 
@@ -34,6 +40,29 @@ class QPResult:
     seconds: float
 
 
+def _kkt(A_a, A_l, b, E_a, E_l, e, eps_a: float):
+    """Solve the KKT system of the program in ``a`` for fixed ``lam``, with k + 1 right-hand
+    sides. Returns (X = A_a' A_l (n, k), P (n, k), p (n,), Y (m, k), y (m,)): a = P lam + p and
+    the equality rows' multipliers Y lam + y."""
+    n = A_a.shape[1]
+    k = A_l.shape[1]
+    m = E_a.shape[0]
+    At = A_a.T
+    X = At @ A_l
+    K = np.zeros((n + m, n + m))
+    K[:n, :n] = At @ A_a
+    K.flat[:(n + m) * n:n + m + 1] += eps_a      # the diagonal of the (n, n) block
+    K[:n, n:] = E_a.T
+    K[n:, :n] = E_a
+    rhs = np.empty((n + m, k + 1))
+    rhs[:n, :k] = -X
+    rhs[:n, k] = At @ b
+    rhs[n:, :k] = -E_l
+    rhs[n:, k] = e
+    sol = np.linalg.solve(K, rhs)
+    return X, sol[:n, :k], sol[:n, k], sol[n:, :k], sol[n:, k]
+
+
 def condense(A_a, A_l, b, E_a, E_l, e, eps_a: float):
     """The reduced least-squares problem in ``lam`` after eliminating ``a``.
 
@@ -42,25 +71,50 @@ def condense(A_a, A_l, b, E_a, E_l, e, eps_a: float):
     manifold and the objective |R lam - c|^2 (the ``eps_a |a|^2`` regulariser included as its
     last n rows). Raises numpy.linalg.LinAlgError when the equality rows are degenerate.
     """
-    n = A_a.shape[1]
-    k = A_l.shape[1]
-    m = E_a.shape[0]
-    Haa = A_a.T @ A_a + eps_a * np.eye(n)
-    K = np.zeros((n + m, n + m))
-    K[:n, :n] = Haa
-    K[:n, n:] = E_a.T
-    K[n:, :n] = E_a
-    rhs = np.zeros((n + m, k + 1))
-    rhs[:n, :k] = -A_a.T @ A_l
-    rhs[:n, k] = A_a.T @ b
-    rhs[n:, :k] = -E_l
-    rhs[n:, k] = e
-    sol = np.linalg.solve(K, rhs)
-    P, p = sol[:n, :k], sol[:n, k]
+    _, P, p, _, _ = _kkt(A_a, A_l, b, E_a, E_l, e, eps_a)
     s = np.sqrt(eps_a)
     R = np.vstack([A_a @ P + A_l, s * P])
     c = np.concatenate([b - A_a @ p, -s * p])
     return P, p, R, c
+
+
+def reduced_objective(A_a, A_l, b, E_a, E_l, e, eps_a: float):
+    """(P, p, H (k, k), g (k,)): :func:`condense`'s a = P lam + p and its objective as
+    lam' H lam + 2 g' lam + const, that is H = R'R and g = -R'c, without forming R.
+
+    With H_aa = A_a'A_a + eps_a I and X = A_a'A_l, the KKT rows give H_aa P = -X - E_a'Y and
+    E_a P = -E_l, so P'H_aa P = -P'X + E_l'Y and R'R = P'H_aa P + P'X + X'P + A_l'A_l
+    = X'P + E_l'Y + A_l'A_l; likewise -R'c = X'p + E_l'y - A_l'b. That replaces two products
+    with the r + n reduced rows by one (n, k) product.
+    """
+    X, P, p, Y, y = _kkt(A_a, A_l, b, E_a, E_l, e, eps_a)
+    H = X.T @ P + E_l.T @ Y + A_l.T @ A_l
+    H += H.T
+    H *= 0.5            # symmetric to rounding, as R'R is
+    g = X.T @ p + E_l.T @ y - A_l.T @ b
+    return P, p, H, g
+
+
+class _Buffers:
+    """Preallocated arguments and results of one conic solver, bound to it without copies."""
+
+    def __init__(self, fn: ca.Function, k: int):
+        self.h = np.zeros((k, k))
+        self.g = np.zeros(k)
+        self.lbx = np.zeros(k)
+        self.ubx = np.zeros(k)
+        self.x0 = np.zeros(k)
+        self.lam_x0 = np.zeros(k)
+        self.x = np.zeros(k)
+        self.lam_x = np.zeros(k)
+        self.fn = fn
+        self.buf, self.trigger = fn.buffer()
+        for i, name in enumerate(fn.name_in()):
+            if name in ("h", "g", "lbx", "ubx", "x0", "lam_x0"):
+                self.buf.set_arg(i, memoryview(getattr(self, name)))
+        for i, name in enumerate(fn.name_out()):
+            if name in ("x", "lam_x"):
+                self.buf.set_res(i, memoryview(getattr(self, name)))
 
 
 class CondensedQP:
@@ -76,10 +130,10 @@ class CondensedQP:
         self.eps_a = float(eps_a)
         self.eps_l = float(eps_l)
         self.timeout_s = float(timeout_s)
-        self._solvers: dict[int, ca.Function] = {}
-        self._warm: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._solvers: dict[int, _Buffers] = {}
+        self._warm: set[int] = set()   # sizes whose buffers hold a usable warm start
 
-    def _conic(self, k: int) -> ca.Function:
+    def _conic(self, k: int) -> _Buffers:
         if k not in self._solvers:
             opts: dict = {"error_on_fail": False}
             if self.solver == "qpoases":
@@ -89,9 +143,9 @@ class CondensedQP:
             elif self.solver == "qrqp":
                 opts["print_iter"] = False
                 opts["print_header"] = False
-            self._solvers[k] = ca.conic(f"balance_qp_{k}", self.solver,
-                                        {"h": ca.Sparsity.dense(k, k),
-                                         "a": ca.Sparsity(0, k)}, opts)
+            fn = ca.conic(f"balance_qp_{k}", self.solver,
+                          {"h": ca.Sparsity.dense(k, k), "a": ca.Sparsity(0, k)}, opts)
+            self._solvers[k] = _Buffers(fn, k)
         return self._solvers[k]
 
     def reset(self) -> None:
@@ -102,34 +156,40 @@ class CondensedQP:
         t0 = time.perf_counter()
         k = A_l.shape[1]
         try:
-            P, p, R, c = condense(A_a, A_l, b, E_a, E_l, e, self.eps_a)
+            P, p, H, g = reduced_objective(A_a, A_l, b, E_a, E_l, e, self.eps_a)
         except np.linalg.LinAlgError as err:
             return QPResult(np.zeros(A_a.shape[1]), np.zeros(k), False,
                             f"degenerate equations of motion ({err})", time.perf_counter() - t0)
         if k == 0:
             return QPResult(p, np.zeros(0), True, "", time.perf_counter() - t0)
-        H = R.T @ R + self.eps_l * np.eye(k)
-        g = -R.T @ c
-        x0, lam0 = self._warm.get(k, (np.zeros(k), np.zeros(k)))
+        qp = self._conic(k)
+        qp.h[:] = H
+        qp.h.flat[::k + 1] += self.eps_l
+        qp.g[:] = g
+        qp.ubx[:] = ub
+        if k in self._warm:
+            qp.x0[:] = qp.x
+            qp.lam_x0[:] = qp.lam_x
+        else:
+            qp.x0[:] = 0.0
+            qp.lam_x0[:] = 0.0
+        self._warm.discard(k)
+        qp.x[:] = np.nan     # a solver that writes nothing must not look like a solution
         try:
-            res = self._conic(k)(h=H, g=g, lbx=np.zeros(k), ubx=np.asarray(ub, float),
-                                 x0=x0, lam_x0=lam0)
+            qp.trigger()
         except RuntimeError as err:  # casadi raises on a solver's internal error
-            self._warm.pop(k, None)
             return QPResult(p, np.zeros(k), False, f"{self.solver}: {err}",
                             time.perf_counter() - t0)
-        lam = np.asarray(res["x"]).ravel()
-        stats = self._conic(k).stats()
+        lam = qp.x.copy()
+        stats = qp.buf.stats()
         seconds = time.perf_counter() - t0
-        if not stats.get("success", False):
-            self._warm.pop(k, None)
+        if qp.buf.ret() != 0 or not stats.get("success", False):
             return QPResult(p, lam, False, f"{self.solver}: {stats.get('return_status', 'failed')}",
                             seconds)
         if not np.all(np.isfinite(lam)):
-            self._warm.pop(k, None)
             return QPResult(p, lam, False, f"{self.solver}: non-finite solution", seconds)
         if seconds > self.timeout_s:
             return QPResult(p, lam, False, f"time-out: {seconds * 1e3:.1f} ms > "
                             f"{self.timeout_s * 1e3:.0f} ms", seconds)
-        self._warm[k] = (lam, np.asarray(res["lam_x"]).ravel())
+        self._warm.add(k)
         return QPResult(P @ lam + p, lam, True, "", seconds)

@@ -226,7 +226,9 @@ class Controller(Protocol):
     ``frame(q_from, q_to, v_ref)`` runs once per control frame with the reference qpos at the
     frame's start and end and the reference qvel over it (for work that holds for a frame, such
     as feedforward); ``__call__(model, data, q_target, v_target)`` runs before every physics
-    substep with the target interpolated to the substep's end, and writes ``data.ctrl``,
+    substep, between ``mj_step1`` and ``mj_step2`` (so ``data``'s kinematics, inertia, contacts
+    and bias forces describe its current state), with the target interpolated to the substep's
+    end, and writes ``data.ctrl``,
     ``data.qfrc_applied`` or ``data.xfrc_applied``; ``reset()`` clears state after a fall. An
     optional ``record(data)`` runs after every substep.
     """
@@ -579,8 +581,12 @@ class Tracker:
         quat = (1 - a) * q_from[3:7] + a * same * q_to[3:7]
         targets[:, 3:7] = quat / np.linalg.norm(quat, axis=1, keepdims=True)
         for q_t in targets:
+            # mj_step split in two: the controller sees the kinematics, inertia, contacts and
+            # bias forces of the state it acts on (a QP controller needs them; mj_step alone
+            # leaves them describing the state before the step).
+            mujoco.mj_step1(m, d)
             self.controller(m, d, q_t, v_ref)
-            mujoco.mj_step(m, d)
+            mujoco.mj_step2(m, d)
             if record is not None:
                 record(d)
         n = max(self._assist_n, 1)

@@ -274,7 +274,7 @@ class Rows:
     def add(self, weight, A_a: np.ndarray | None, b: np.ndarray,
             lam: np.ndarray | None = None) -> None:
         """weight: scalar or one per row; A_a (r, nv) or None (zeros); lam (r, k) or None."""
-        if np.ndim(weight) == 0:
+        if isinstance(weight, (float, int)):
             s = col = math.sqrt(weight)
         else:
             s = np.sqrt(np.asarray(weight, dtype=float))
@@ -328,7 +328,7 @@ def step_offset(com_err, com_vel_err, stance_err, omega: float, t_land: float,
     s = np.asarray(stance_err, float)
     off = (1.0 + drift) * (s + gain * (e - s) * math.exp(omega * max(t_land, 0.0)))
     off[2] = 0.0
-    n = np.linalg.norm(off)
+    n = math.hypot(off[0], off[1])
     return off * (limit / n) if n > limit else off
 
 
@@ -362,6 +362,7 @@ class BalanceController:
         self.root_body = int(model.jnt_bodyid[0])
         self.mass = float(model.body_subtreemass[self.root_body])
         self.feet = [int(b) for b in feet]
+        self._feet = np.array(self.feet, int)
         # Which foot each body belongs to (-1: none), so a toe contact counts as its foot's.
         self._foot_of = np.full(model.nbody, -1)
         for f, b in enumerate(self.feet):
@@ -375,6 +376,7 @@ class BalanceController:
         self.solve_times: list[float] = []     # seconds per solve, the whole step included
         self.qp = CondensedQP(cfg.solver, cfg.w_acc, cfg.w_force, cfg.solve_timeout_s)
         self._M = np.zeros((self.nv, self.nv))
+        self._e = np.zeros(self.nv)
         self._eye = np.eye(self.nv)
         self._jac = np.zeros((6, self.nv))
         self._jacdot = np.zeros((6, self.nv))
@@ -433,8 +435,8 @@ class BalanceController:
         the floor at push-off) keeps its swing task instead, and its contacts carry nothing in
         the plan. Touching down shortly before the reference does counts as landing.
         """
-        F = len(self.feet)
-        touching = np.array([np.any(contact_feet == f) for f in range(F)], bool)
+        touching = np.zeros(len(self.feet), bool)
+        touching[contact_feet[contact_feet >= 0]] = True
         if ref.foot_clearance is None:
             return touching
         planted = planted_feet(ref, self.repair)
@@ -512,7 +514,9 @@ class BalanceController:
         A_a, A_l, b = rows.stacked()
         res = self.qp.solve(A_a, A_l, b, M[:6], -G[:6], -h[:6], ub)
         self._record(res, time.perf_counter() - t0, data)
-        self._Mdiag = np.diag(M)[6:].copy()
+        Mdiag = np.diag(M)[6:]
+        self._servo_kp, self._servo_kd = cfg.servo_kp * Mdiag, cfg.servo_kd * Mdiag
+        self._fallback_kp, self._fallback_kd = cfg.fallback_kp * Mdiag, cfg.fallback_kd * Mdiag
         self._plan_q = data.qpos.copy()
         self._plan_v = data.qvel.copy()
         self._plan_t = data.time
@@ -561,58 +565,57 @@ class BalanceController:
         rolling about the contacts lands the heel or lifts it)."""
         cfg, m = self.config, self.model
         v = data.qvel
+        xpos = data.xpos[self._feet]                       # (F, 3)
         if stance.any():
-            self._stance_err = np.mean([data.xpos[b] - ref.foot_pos[f]
-                                        for f, b in enumerate(self.feet) if stance[f]], 0)
-        height = max(ref.com[2] - np.min(ref.foot_pos[:, 2]), 0.3)
+            self._stance_err = (xpos[stance] - ref.foot_pos[stance]).mean(axis=0)
+        height = max(ref.com[2] - ref.foot_pos[:, 2].min(), 0.3)
         omega = math.sqrt(-m.opt.gravity[2] / height)
         lift = swing_lift(ref.sole_vel, ref.foot_clearance, self.repair)
         t_land = (ref.time_to_plant if ref.time_to_plant is not None
                   else np.full(len(self.feet), cfg.time_to_land_s))
+        com_err, com_vel_err = com - ref.com, com_vel - ref.com_vel
+        rerr = np.zeros(3)
         J, Jdot = self._jac, self._jacdot
         for f, b in enumerate(self.feet):
             mujoco.mj_jacBody(m, data, J[:3], J[3:], b)
-            mujoco.mj_jacDot(m, data, Jdot[:3], Jdot[3:], data.xpos[b], b)
+            mujoco.mj_jacDot(m, data, Jdot[:3], Jdot[3:], xpos[f], b)
             vf = J @ v
-            rerr = np.zeros(3)
             mujoco.mju_subQuat(rerr, ref.foot_quat[f], data.xquat[b])
-            rerr = data.xmat[b].reshape(3, 3) @ rerr      # subQuat's is in the foot's frame
-            acc = np.zeros(6)
-            acc[3:] = (ref.foot_angacc[f] + cfg.foot_rot_kp * rerr
-                       + cfg.foot_kd * (ref.foot_angvel[f] - vf[3:]))
+            rerr_w = data.xmat[b].reshape(3, 3) @ rerr      # subQuat's is in the foot's frame
+            ang = (ref.foot_angacc[f] + cfg.foot_rot_kp * rerr_w
+                   + cfg.foot_kd * (ref.foot_angvel[f] - vf[3:]))
             if stance[f]:
-                rows.add(cfg.w_foot_stance, J[3:], (acc - Jdot @ v)[3:])
+                rows.add(cfg.w_foot_stance, J[3:], ang - Jdot[3:] @ v)
                 continue
-            shift = step_offset(com - ref.com, com_vel - ref.com_vel, self._stance_err, omega,
+            shift = step_offset(com_err, com_vel_err, self._stance_err, omega,
                                 t_land[f], cfg.step_gain, cfg.step_drift, cfg.step_limit)
-            perr = ref.foot_pos[f] + shift - data.xpos[b]
+            perr = ref.foot_pos[f] + shift - xpos[f]
             perr[2] += lift[f]
+            acc = np.empty(6)
             acc[:3] = (ref.foot_acc[f] + cfg.foot_kp * perr
                        + cfg.foot_kd * (ref.foot_vel[f] - vf[:3]))
+            acc[3:] = ang
             rows.add(cfg.w_foot, J, acc - Jdot @ v)
 
     # ---- every physics step
 
     def torque(self, data: mujoco.MjData) -> np.ndarray:
         """(nv - 6,) joint torques for ``data``'s current state under the current plan."""
-        cfg = self.config
         m = self.model
         if self._plan_q is None:
             return np.zeros(self.na)
-        e = np.zeros(self.nv)
+        e = self._e
         if self._fallback:
             qref, vref = self._fallback_target
             mujoco.mj_differentiatePos(m, e, 1.0, data.qpos, qref)
-            return self._Mdiag * (cfg.fallback_kp * e[6:]
-                                  + cfg.fallback_kd * (vref - data.qvel)[6:])
+            return self._fallback_kp * e[6:] + self._fallback_kd * (vref[6:] - data.qvel[6:])
         # Hold the plan: PD towards the state the QP's accelerations predict by now.
         s = data.time - self._plan_t
         q_pred = self._plan_q.copy()
-        mujoco.mj_integratePos(m, q_pred, self._plan_v + 0.5 * self._plan_a * s, s)
+        mujoco.mj_integratePos(m, q_pred, self._plan_v + (0.5 * s) * self._plan_a, s)
         mujoco.mj_differentiatePos(m, e, 1.0, data.qpos, q_pred)
-        v_pred = self._plan_v + self._plan_a * s
-        return self._tau + self._Mdiag * (cfg.servo_kp * e[6:]
-                                          + cfg.servo_kd * (v_pred - data.qvel)[6:])
+        v_pred = self._plan_v[6:] + s * self._plan_a[6:]
+        return self._tau + self._servo_kp * e[6:] + self._servo_kd * (v_pred - data.qvel[6:])
 
 
 # --------------------------------------------------------------------------------------------
@@ -625,7 +628,9 @@ class MotionReference:
     qpos: (T, nq) frames in MuJoCo's coordinates; velocities and accelerations are central finite
     differences (``mj_differentiatePos``), the centre of mass and the feet come from the model's
     own kinematics. Between frames, positions are interpolated on the configuration manifold and
-    derivatives linearly; past the last frame the reference holds it.
+    derivatives linearly; past the last frame the reference holds it. The per-frame arrays are
+    read at construction into the interpolation table: change ``qpos`` and call
+    ``_kinematics()`` again rather than editing them in place.
     """
 
     def __init__(self, model: mujoco.MjModel, qpos: np.ndarray, fps: float, feet: list[int],
@@ -713,6 +718,17 @@ class MotionReference:
         for t in range(T - 1, -1, -1):
             nxt = np.where(planted[t], t, nxt)
             self.time_to_plant[t] = (nxt - t) * dt
+        # Everything :meth:`at` interpolates linearly, side by side in one array: one
+        # interpolation per query instead of thirteen (queried a hundred times a second).
+        parts = [self.qvel, self.qacc, self.com, self.com_vel, self.com_acc, self.foot_pos,
+                 self.foot_vel, self.foot_acc, self.foot_angvel, self.foot_angacc,
+                 self.foot_clearance, self.sole_vel, self.time_to_plant]
+        self._packed = np.concatenate([x.reshape(T, -1) for x in parts], axis=1)
+        self._slices, i = [], 0
+        for x in parts:
+            n = int(np.prod(x.shape[1:]))
+            self._slices.append((slice(i, i + n), x.shape[1:]))
+            i += n
 
     def at(self, time_s: float) -> ReferenceState:
         f = float(np.clip(time_s, 0.0, self.duration)) * self.fps
@@ -721,18 +737,15 @@ class MotionReference:
         q = self.qpos[k].copy()
         mujoco.mj_integratePos(self.model, q, self._dq[k], u)
 
-        def lerp(x):
-            return (1 - u) * x[k] + u * x[k + 1]
-
+        row = (1 - u) * self._packed[k] + u * self._packed[k + 1]
+        (qvel, qacc, com, com_vel, com_acc, foot_pos, foot_vel, foot_acc, foot_angvel,
+         foot_angacc, clearance, sole_vel, to_plant) = [row[sl].reshape(shape)
+                                                        for sl, shape in self._slices]
         quat = np.array([_slerp(self.foot_quat[k, i], self.foot_quat[k + 1, i], u)
                          for i in range(len(self.feet))]).reshape(-1, 4)
-        return ReferenceState(q, lerp(self.qvel), lerp(self.qacc), lerp(self.com),
-                              lerp(self.com_vel), lerp(self.com_acc), lerp(self.foot_pos),
-                              lerp(self.foot_vel), lerp(self.foot_acc), quat,
-                              lerp(self.foot_angvel), lerp(self.foot_angacc),
-                              lerp(self.foot_clearance),
-                              lerp(self.sole_vel),
-                              None if self.time_to_plant is None else lerp(self.time_to_plant))
+        return ReferenceState(q, qvel, qacc, com, com_vel, com_acc, foot_pos, foot_vel, foot_acc,
+                              quat, foot_angvel, foot_angacc, clearance, sole_vel,
+                              None if self.time_to_plant is None else to_plant)
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:

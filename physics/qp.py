@@ -135,7 +135,8 @@ class CondensedQP:
 
     def _conic(self, k: int) -> _Buffers:
         if k not in self._solvers:
-            opts: dict = {"error_on_fail": False}
+            # A failed solve raises (caught in solve), so a success needs no stats query.
+            opts: dict = {"error_on_fail": True}
             if self.solver == "qpoases":
                 opts["printLevel"] = "none"
             elif self.solver == "osqp":
@@ -177,15 +178,14 @@ class CondensedQP:
         qp.x[:] = np.nan     # a solver that writes nothing must not look like a solution
         try:
             qp.trigger()
-        except RuntimeError as err:  # casadi raises on a solver's internal error
-            return QPResult(p, np.zeros(k), False, f"{self.solver}: {err}",
+        except RuntimeError as err:  # the solver failed, or casadi refused the problem
+            status = str(err).strip()
+            if "process failed" in status:  # the solver ran and failed: say how
+                status = f"return status {qp.buf.stats().get('return_status', '?')}"
+            return QPResult(p, qp.x.copy(), False, f"{self.solver}: {status}",
                             time.perf_counter() - t0)
         lam = qp.x.copy()
-        stats = qp.buf.stats()
         seconds = time.perf_counter() - t0
-        if qp.buf.ret() != 0 or not stats.get("success", False):
-            return QPResult(p, lam, False, f"{self.solver}: {stats.get('return_status', 'failed')}",
-                            seconds)
         if not np.all(np.isfinite(lam)):
             return QPResult(p, lam, False, f"{self.solver}: non-finite solution", seconds)
         if seconds > self.timeout_s:

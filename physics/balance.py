@@ -377,6 +377,10 @@ class BalanceController:
         self.qp = CondensedQP(cfg.solver, cfg.w_acc, cfg.w_force, cfg.solve_timeout_s)
         self._M = np.zeros((self.nv, self.nv))
         self._e = np.zeros(self.nv)
+        # With hinges (and slides) only below the root, joint qpos are the dofs themselves
+        # (qpos[7:] against qvel[6:]) and the per-substep hold needs no manifold arithmetic.
+        self._flat_joints = bool(np.all(np.isin(model.jnt_type[1:], (mujoco.mjtJoint.mjJNT_HINGE,
+                                                                     mujoco.mjtJoint.mjJNT_SLIDE))))
         self._eye = np.eye(self.nv)
         self._jac = np.zeros((6, self.nv))
         self._jacdot = np.zeros((6, self.nv))
@@ -481,17 +485,20 @@ class BalanceController:
         B = pyramid_basis_batch(normal, cfg.friction, cfg.sides)           # (nc, 3, sides)
         Fsum = B.transpose(1, 0, 2).reshape(3, k)
         Mom = cross_rows(pos - com, B).transpose(1, 0, 2).reshape(3, k)
-        G = np.zeros((nv, k))
         rows = Rows(nv, k)
-        jacp, jacdot = self._jac[:3], self._jacdot[:3]
+        Jc = np.empty((nc, 3, nv))                      # contact points' Jacobians
         for i in range(nc):
-            mujoco.mj_jac(m, data, jacp, None, pos[i], body[i])
-            G[:, i * cfg.sides:(i + 1) * cfg.sides] = jacp.T @ B[i]
-            if holds[i]:
-                # Stance: the point's acceleration cancels its slip velocity.
-                mujoco.mj_jacDot(m, data, jacdot, None, pos[i], body[i])
-                rows.add(cfg.w_contact, jacp,
-                         -cfg.slip_kd * (jacp @ data.qvel) - jacdot @ data.qvel)
+            mujoco.mj_jac(m, data, Jc[i], None, pos[i], body[i])
+        G = (Jc.transpose(0, 2, 1) @ B).transpose(1, 0, 2).reshape(nv, k)
+        held = np.flatnonzero(holds)
+        if len(held):
+            # Stance: every supporting point's acceleration cancels its slip velocity.
+            Jd = np.empty((len(held), 3, nv))
+            for j, i in enumerate(held):
+                mujoco.mj_jacDot(m, data, Jd[j], None, pos[i], body[i])
+            Jh = Jc[held]
+            rows.add(cfg.w_contact, Jh.reshape(-1, nv),
+                     (-cfg.slip_kd * (Jh @ data.qvel) - Jd @ data.qvel).reshape(-1))
 
         self._joint_rows(rows, data, ref, stance)
         if cfg.w_foot > 0 and ref.foot_pos is not None:
@@ -607,15 +614,24 @@ class BalanceController:
         e = self._e
         if self._fallback:
             qref, vref = self._fallback_target
-            mujoco.mj_differentiatePos(m, e, 1.0, data.qpos, qref)
-            return self._fallback_kp * e[6:] + self._fallback_kd * (vref[6:] - data.qvel[6:])
+            if self._flat_joints:
+                err = qref[7:] - data.qpos[7:]
+            else:
+                mujoco.mj_differentiatePos(m, e, 1.0, data.qpos, qref)
+                err = e[6:]
+            return self._fallback_kp * err + self._fallback_kd * (vref[6:] - data.qvel[6:])
         # Hold the plan: PD towards the state the QP's accelerations predict by now.
         s = data.time - self._plan_t
-        q_pred = self._plan_q.copy()
-        mujoco.mj_integratePos(m, q_pred, self._plan_v + (0.5 * s) * self._plan_a, s)
-        mujoco.mj_differentiatePos(m, e, 1.0, data.qpos, q_pred)
         v_pred = self._plan_v[6:] + s * self._plan_a[6:]
-        return self._tau + self._servo_kp * e[6:] + self._servo_kd * (v_pred - data.qvel[6:])
+        if self._flat_joints:
+            err = self._plan_q[7:] + s * (self._plan_v[6:] + (0.5 * s) * self._plan_a[6:]) \
+                - data.qpos[7:]
+        else:
+            q_pred = self._plan_q.copy()
+            mujoco.mj_integratePos(m, q_pred, self._plan_v + (0.5 * s) * self._plan_a, s)
+            mujoco.mj_differentiatePos(m, e, 1.0, data.qpos, q_pred)
+            err = e[6:]
+        return self._tau + self._servo_kp * err + self._servo_kd * (v_pred - data.qvel[6:])
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from physics.balance import (BalanceConfig, BalanceController, MotionReference, 
                              StreamReference, foot_bodies, leg_dofs, pyramid_basis,
                              pyramid_basis_batch, step_offset)
 from physics.mjcf import build_humanoid, load_humanoid
-from physics.qp import CondensedQP, condense
+from physics.qp import CondensedQP, condense, reduced_objective
 from physics.repair import (RepairConfig, floor_lift, foot_lock_offsets, lock_feet, planted_feet,
                             swing_lift)
 from physics.tracking import Tracker, TrackerConfig
@@ -79,6 +79,20 @@ def test_condensing_is_exact_on_the_constraint_manifold():
     np.testing.assert_allclose(np.sum((R @ lam - c) ** 2), full, rtol=1e-9)
 
 
+def test_reduced_objective_is_the_condensed_rows_normal_equations():
+    # The solver's Hessian and gradient come from the KKT multipliers, not from R: the same
+    # numbers as R'R and -R'c.
+    for seed in range(3):
+        A_a, A_l, b, E_a, E_l, e = _random_problem(seed=seed)
+        P, p, R, c = condense(A_a, A_l, b, E_a, E_l, e, eps_a=1e-4)
+        P2, p2, H, g = reduced_objective(A_a, A_l, b, E_a, E_l, e, eps_a=1e-4)
+        np.testing.assert_allclose(P2, P, atol=1e-12)
+        np.testing.assert_allclose(p2, p, atol=1e-12)
+        np.testing.assert_allclose(H, R.T @ R, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(g, -R.T @ c, rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(H, H.T)
+
+
 def test_condensed_qp_matches_a_direct_solve_of_the_full_program():
     import casadi as ca
 
@@ -113,6 +127,25 @@ def test_condensed_qp_reports_failures_instead_of_raising():
     slow = CondensedQP("daqp", timeout_s=0.0).solve(A_a, A_l, b, E_a, E_l, e,
                                                     np.ones(A_l.shape[1]))
     assert not slow.ok and slow.message.startswith("time-out")
+    refused = qp.solve(A_a, A_l, b, E_a, E_l, e, -np.ones(A_l.shape[1]))   # ub below lb = 0
+    assert not refused.ok and "daqp" in refused.message
+    # A failure leaves no stale warm start behind: the next good problem solves as a fresh one.
+    again = qp.solve(A_a, A_l, b, E_a, E_l, e, np.ones(A_l.shape[1]))
+    fresh = CondensedQP("daqp").solve(A_a, A_l, b, E_a, E_l, e, np.ones(A_l.shape[1]))
+    assert again.ok
+    np.testing.assert_allclose(again.lam, fresh.lam, atol=1e-9)
+
+
+def test_warm_started_solves_match_cold_ones():
+    qp = CondensedQP("daqp")
+    for seed in range(4):                     # same size k: each solve starts from the last
+        A_a, A_l, b, E_a, E_l, e = _random_problem(seed=seed)
+        ub = np.full(A_l.shape[1], 0.5)
+        warm, cold = qp.solve(A_a, A_l, b, E_a, E_l, e, ub), CondensedQP("daqp").solve(
+            A_a, A_l, b, E_a, E_l, e, ub)
+        assert warm.ok and cold.ok
+        np.testing.assert_allclose(warm.lam, cold.lam, atol=1e-8)
+        np.testing.assert_allclose(warm.a, cold.a, atol=1e-8)
 
 
 def test_unknown_solver_is_refused():
@@ -343,6 +376,32 @@ def test_balance_is_a_tracker_mode_that_applies_joint_torques_only(humanoid_xml)
     assert not np.any(tracker.data.xfrc_applied)
     # The servos are off: every joint torque comes from the QP.
     assert np.all(tracker.model.actuator_gainprm[tracker.servos, 0] == 0.0)
+
+
+def test_the_plan_hold_on_hinges_equals_the_configuration_manifold_formula(humanoid_xml):
+    tracker, _ = _track(humanoid_xml, make_walk(seconds=1.0), "balance", 5)
+    ctrl, d = tracker.controller.controller, tracker.data
+    assert ctrl._flat_joints                     # the built humanoid has hinges below the root
+    d.time = ctrl._plan_t + 0.004                # a substep and a bit into the plan
+    d.qpos[7:] += 0.01
+    flat = ctrl.torque(d)
+    ctrl._flat_joints = False
+    try:
+        general = ctrl.torque(d)
+    finally:
+        ctrl._flat_joints = True
+    np.testing.assert_allclose(flat, general, rtol=1e-9, atol=1e-9)
+    assert np.abs(flat - ctrl._tau).max() > 1.0   # the hold does push back on the offset
+    # The PD fallback after a failed solve, likewise.
+    ctrl._fallback, ctrl._fallback_target = True, (d.qpos + 0.02, d.qvel * 0.5)
+    ctrl._fallback_target[0][3:7] = d.qpos[3:7]  # keep the root quaternion a unit one
+    flat = ctrl.torque(d)
+    ctrl._flat_joints = False
+    try:
+        general = ctrl.torque(d)
+    finally:
+        ctrl._flat_joints, ctrl._fallback = True, False
+    np.testing.assert_allclose(flat, general, rtol=1e-9, atol=1e-9)
 
 
 def test_standing_under_a_side_push_without_falling(humanoid_xml):

@@ -82,7 +82,15 @@ class BalanceConfig:
     com_kp: float = 5.868155
     com_kd: float = 14.739717
     w_com: float = 10.798297
-    com_horizontal: float = 1.0
+    # Horizontal centre-of-mass rows weigh com_horizontal times the vertical one, and a swing
+    # foot may land up to step_limit m from the reference's landing point. On the 22 recorded
+    # Bandai walks of benchmarks/results/tracking_table.txt, 5 and 0.8 left 15 walks without a
+    # fall (14 falls, pushes survived 24 of 44) where 1 and 0.3 left 8 (38 falls, 36 of them
+    # path drift; pushes 10 of 44): the walker comes back onto the reference's path instead of
+    # drifting off it sideways. 3-5 with 0.5-0.8 all measured 10-15; 8, or 1.5 for the step
+    # gain, worse. The generated walks of bench_balance.py --generated did not change (2 of 26
+    # without a fall against 1; 1,112 falls against 1,103).
+    com_horizontal: float = 5.0
     angmom_kd: float = 5.0
     w_angmom: float = 0.183326
     # Stance contacts: acceleration that cancels slip.
@@ -100,7 +108,7 @@ class BalanceConfig:
     # step_limit metres; time_to_land_s when the reference does not say when the foot lands.
     step_gain: float = 1.2
     step_drift: float = 0.221594
-    step_limit: float = 0.3
+    step_limit: float = 0.8
     time_to_land_s: float = 0.25
     # Regularisers.
     w_torque: float = 1e-5
@@ -503,8 +511,8 @@ class BalanceController:
         self._joint_rows(rows, data, ref, stance)
         if cfg.w_foot > 0 and ref.foot_pos is not None:
             self._foot_rows(rows, data, ref, stance, com, com_vel)
-        # Centre of mass: m a_com = sum f + m g (Newton, exact). Horizontally the stepping does
-        # most of the work, so the weight there is a fraction.
+        # Centre of mass: m a_com = sum f + m g (Newton, exact); horizontally weighted up by
+        # com_horizontal (see BalanceConfig).
         a_com = ref.com_acc + cfg.com_kp * (ref.com - com) + cfg.com_kd * (ref.com_vel - com_vel)
         w_com = cfg.w_com * np.array([cfg.com_horizontal, cfg.com_horizontal, 1.0])
         rows.add(w_com, None, a_com - m.opt.gravity, lam=Fsum / self.mass)

@@ -278,6 +278,22 @@ class Rows:
         self.nv, self.k = nv, k
         self._blocks: list = []
         self._r = 0
+        self._d = np.zeros(nv)        # diagonal rows: weights and weighted targets
+        self._dt = np.zeros(nv)
+
+    def add_diagonal(self, weight, target: np.ndarray) -> None:
+        """Rows ``sqrt(w_i) (a_i - target_i)``, one per dof, kept as vectors (see
+        :mod:`physics.qp`): weight scalar or (nv,), target (nv,)."""
+        w = np.broadcast_to(np.asarray(weight, dtype=float), (self.nv,))
+        self._d += w
+        self._dt += w * np.asarray(target, dtype=float)
+
+    def diagonal(self):
+        """(d (nv,), t (nv,)) of the diagonal rows (t 0 where d is), or None without any."""
+        if not self._d.any():
+            return None
+        t = np.divide(self._dt, self._d, out=np.zeros(self.nv), where=self._d > 0)
+        return self._d.copy(), t
 
     def add(self, weight, A_a: np.ndarray | None, b: np.ndarray,
             lam: np.ndarray | None = None) -> None:
@@ -389,7 +405,6 @@ class BalanceController:
         # (qpos[7:] against qvel[6:]) and the per-substep hold needs no manifold arithmetic.
         self._flat_joints = bool(np.all(np.isin(model.jnt_type[1:], (mujoco.mjtJoint.mjJNT_HINGE,
                                                                      mujoco.mjtJoint.mjJNT_SLIDE))))
-        self._eye = np.eye(self.nv)
         self._jac = np.zeros((6, self.nv))
         self._jacdot = np.zeros((6, self.nv))
         kp = np.full(self.nv, cfg.joint_kp)
@@ -527,7 +542,7 @@ class BalanceController:
         ub = np.repeat(np.where(holds | cfg.swing_contacts_support, cfg.force_max, 0.0),
                        cfg.sides)
         A_a, A_l, b = rows.stacked()
-        res = self.qp.solve(A_a, A_l, b, M[:6], -G[:6], -h[:6], ub)
+        res = self.qp.solve(A_a, A_l, b, M[:6], -G[:6], -h[:6], ub, rows.diagonal())
         self._record(res, time.perf_counter() - t0, data)
         Mdiag = np.diag(M)[6:]
         self._servo_kp, self._servo_kd = cfg.servo_kp * Mdiag, cfg.servo_kd * Mdiag
@@ -571,7 +586,7 @@ class BalanceController:
         w = self._sqrt_w ** 2
         for f in range(len(self.feet)):
             w[self._leg_dofs[f]] *= cfg.stance_leg_scale if stance[f] else cfg.swing_leg_scale
-        rows.add(w, self._eye, a_des)
+        rows.add_diagonal(w, a_des)
 
     def _foot_rows(self, rows: "Rows", data, ref: ReferenceState, stance: np.ndarray,
                    com: np.ndarray, com_vel: np.ndarray) -> None:

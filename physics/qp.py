@@ -4,8 +4,12 @@ The program is a weighted least-squares problem over accelerations ``a`` (n) and
 coefficients ``lam`` (k), with a few equality rows (the floating base's equations of motion) and
 bounds on ``lam`` only::
 
-    minimise   |A_a a + A_l lam - b|^2 + eps_a |a|^2 + eps_l |lam|^2
+    minimise   |A_a a + A_l lam - b|^2 + sum_i d_i (a_i - t_i)^2 + eps_a |a|^2 + eps_l |lam|^2
     subject to E_a a + E_l lam = e,        0 <= lam <= ub
+
+The optional diagonal rows (weights d, targets t; "diag") are rows of A_a that hold a single
+one, given as vectors: the balance controller's per-dof tracking rows, a third of all rows,
+enter the normal equations without a matrix product.
 
 For a fixed ``lam`` the optimal ``a`` is affine in ``lam`` (one KKT solve with k + 1 right-hand
 sides), so substituting it leaves a k-variable QP with bounds only: exact, and far smaller than
@@ -25,6 +29,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from scipy.linalg import lapack
 
 SOLVERS = ("daqp", "qpoases", "osqp", "proxqp", "qrqp")
 
@@ -40,10 +45,10 @@ class QPResult:
     seconds: float
 
 
-def _kkt(A_a, A_l, b, E_a, E_l, e, eps_a: float):
+def _kkt(A_a, A_l, b, E_a, E_l, e, eps_a: float, diag=None):
     """Solve the KKT system of the program in ``a`` for fixed ``lam``, with k + 1 right-hand
     sides. Returns (X = A_a' A_l (n, k), P (n, k), p (n,), Y (m, k), y (m,)): a = P lam + p and
-    the equality rows' multipliers Y lam + y."""
+    the equality rows' multipliers Y lam + y. ``diag``: None or (d (n,), t (n,))."""
     n = A_a.shape[1]
     k = A_l.shape[1]
     m = E_a.shape[0]
@@ -57,37 +62,51 @@ def _kkt(A_a, A_l, b, E_a, E_l, e, eps_a: float):
     rhs = np.empty((n + m, k + 1))
     rhs[:n, :k] = -X
     rhs[:n, k] = At @ b
+    if diag is not None:
+        d, t = diag
+        K.flat[:(n + m) * n:n + m + 1] += d
+        rhs[:n, k] += d * t
     rhs[n:, :k] = -E_l
     rhs[n:, k] = e
-    sol = np.linalg.solve(K, rhs)
+    # LAPACK's LU directly, in place: numpy.linalg.solve's wrapping costs a quarter of the call
+    # at this size.
+    _, _, sol, info = lapack.dgesv(K, rhs, overwrite_a=1, overwrite_b=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"singular KKT matrix (LAPACK dgesv info {info})")
     return X, sol[:n, :k], sol[:n, k], sol[n:, :k], sol[n:, k]
 
 
-def condense(A_a, A_l, b, E_a, E_l, e, eps_a: float):
+def condense(A_a, A_l, b, E_a, E_l, e, eps_a: float, diag=None):
     """The reduced least-squares problem in ``lam`` after eliminating ``a``.
 
     A_a (r, n), A_l (r, k), b (r,): objective rows; E_a (m, n), E_l (m, k), e (m,): equality rows.
     Returns (P (n, k), p (n,), R (r + n, k), c (r + n,)) with a = P lam + p on the constraint
     manifold and the objective |R lam - c|^2 (the ``eps_a |a|^2`` regulariser included as its
     last n rows). Raises numpy.linalg.LinAlgError when the equality rows are degenerate.
+    ``diag`` (d, t): the diagonal rows, appended to R and c as rows of their own.
     """
-    _, P, p, _, _ = _kkt(A_a, A_l, b, E_a, E_l, e, eps_a)
+    _, P, p, _, _ = _kkt(A_a, A_l, b, E_a, E_l, e, eps_a, diag)
     s = np.sqrt(eps_a)
-    R = np.vstack([A_a @ P + A_l, s * P])
-    c = np.concatenate([b - A_a @ p, -s * p])
-    return P, p, R, c
+    R = [A_a @ P + A_l, s * P]
+    c = [b - A_a @ p, -s * p]
+    if diag is not None:
+        sd = np.sqrt(diag[0])
+        R.append(sd[:, None] * P)
+        c.append(sd * (diag[1] - p))
+    return P, p, np.vstack(R), np.concatenate(c)
 
 
-def reduced_objective(A_a, A_l, b, E_a, E_l, e, eps_a: float):
+def reduced_objective(A_a, A_l, b, E_a, E_l, e, eps_a: float, diag=None):
     """(P, p, H (k, k), g (k,)): :func:`condense`'s a = P lam + p and its objective as
     lam' H lam + 2 g' lam + const, that is H = R'R and g = -R'c, without forming R.
 
     With H_aa = A_a'A_a + eps_a I and X = A_a'A_l, the KKT rows give H_aa P = -X - E_a'Y and
     E_a P = -E_l, so P'H_aa P = -P'X + E_l'Y and R'R = P'H_aa P + P'X + X'P + A_l'A_l
     = X'P + E_l'Y + A_l'A_l; likewise -R'c = X'p + E_l'y - A_l'b. That replaces two products
-    with the r + n reduced rows by one (n, k) product.
+    with the r + n reduced rows by one (n, k) product. The diagonal rows enter through H_aa and
+    the KKT right-hand side only, so the same two formulas hold with them.
     """
-    X, P, p, Y, y = _kkt(A_a, A_l, b, E_a, E_l, e, eps_a)
+    X, P, p, Y, y = _kkt(A_a, A_l, b, E_a, E_l, e, eps_a, diag)
     H = X.T @ P + E_l.T @ Y + A_l.T @ A_l
     H += H.T
     H *= 0.5            # symmetric to rounding, as R'R is
@@ -152,12 +171,13 @@ class CondensedQP:
     def reset(self) -> None:
         self._warm.clear()
 
-    def solve(self, A_a, A_l, b, E_a, E_l, e, ub) -> QPResult:
-        """Solve; ``ub`` (k,) upper bounds of ``lam`` (lower bounds are 0)."""
+    def solve(self, A_a, A_l, b, E_a, E_l, e, ub, diag=None) -> QPResult:
+        """Solve; ``ub`` (k,) upper bounds of ``lam`` (lower bounds are 0); ``diag`` None or
+        (d (n,) >= 0, t (n,)), the diagonal rows."""
         t0 = time.perf_counter()
         k = A_l.shape[1]
         try:
-            P, p, H, g = reduced_objective(A_a, A_l, b, E_a, E_l, e, self.eps_a)
+            P, p, H, g = reduced_objective(A_a, A_l, b, E_a, E_l, e, self.eps_a, diag)
         except np.linalg.LinAlgError as err:
             return QPResult(np.zeros(A_a.shape[1]), np.zeros(k), False,
                             f"degenerate equations of motion ({err})", time.perf_counter() - t0)

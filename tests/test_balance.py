@@ -93,6 +93,41 @@ def test_reduced_objective_is_the_condensed_rows_normal_equations():
         np.testing.assert_array_equal(H, H.T)
 
 
+def test_diagonal_rows_are_the_same_program_as_the_rows_written_out():
+    A_a, A_l, b, E_a, E_l, e = _random_problem(seed=4)
+    n, k = A_a.shape[1], A_l.shape[1]
+    rng = np.random.default_rng(5)
+    d, t = rng.uniform(0.1, 3.0, n), rng.normal(size=n)
+    # The same rows as a matrix: sqrt(d_i) (a_i - t_i).
+    A2 = np.vstack([A_a, np.diag(np.sqrt(d))])
+    L2 = np.vstack([A_l, np.zeros((n, k))])
+    b2 = np.concatenate([b, np.sqrt(d) * t])
+    P, p, H, g = reduced_objective(A_a, A_l, b, E_a, E_l, e, 1e-4, diag=(d, t))
+    P2, p2, H2, g2 = reduced_objective(A2, L2, b2, E_a, E_l, e, 1e-4)
+    for x, y in ((P, P2), (p, p2), (H, H2), (g, g2)):
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-10)
+    # condense's rows with them give the same Hessian.
+    _, _, R, c = condense(A_a, A_l, b, E_a, E_l, e, 1e-4, diag=(d, t))
+    np.testing.assert_allclose(R.T @ R, H, rtol=1e-9, atol=1e-10)
+    ub = np.full(k, 0.5)
+    one = CondensedQP("daqp").solve(A_a, A_l, b, E_a, E_l, e, ub, diag=(d, t))
+    two = CondensedQP("daqp").solve(A2, L2, b2, E_a, E_l, e, ub)
+    assert one.ok and two.ok
+    np.testing.assert_allclose(one.a, two.a, atol=1e-7)
+
+
+def test_rows_keep_diagonal_blocks_as_weights_and_targets():
+    rows = Rows(nv=3, k=1)
+    assert rows.diagonal() is None
+    rows.add_diagonal(np.array([1.0, 0.0, 4.0]), np.array([2.0, 5.0, 1.0]))
+    rows.add_diagonal(1.0, np.array([0.0, 3.0, 6.0]))      # a second block adds up
+    d, t = rows.diagonal()
+    np.testing.assert_allclose(d, [2.0, 1.0, 5.0])
+    np.testing.assert_allclose(t, [1.0, 3.0, 2.0])          # weighted means of the targets
+    A_a, A_l, b = rows.stacked()
+    assert A_a.shape == (0, 3) and A_l.shape == (0, 1) and b.shape == (0,)
+
+
 def test_condensed_qp_matches_a_direct_solve_of_the_full_program():
     import casadi as ca
 

@@ -596,8 +596,9 @@ class BalanceController:
         cfg, m = self.config, self.model
         v = data.qvel
         xpos = data.xpos[self._feet]                       # (F, 3)
-        if stance.any():
-            self._stance_err = (xpos[stance] - ref.foot_pos[stance]).mean(axis=0)
+        n_stance = int(stance.sum())
+        if n_stance:
+            self._stance_err = (xpos - ref.foot_pos)[stance].sum(axis=0) / n_stance
         height = max(ref.com[2] - ref.foot_pos[:, 2].min(), 0.3)
         omega = math.sqrt(-m.opt.gravity[2] / height)
         lift = swing_lift(ref.sole_vel, ref.foot_clearance, self.repair)

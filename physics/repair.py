@@ -91,10 +91,11 @@ def swing_lift(sole_vel: np.ndarray, clearance: np.ndarray, config: RepairConfig
     """
     speed = planar_speed(sole_vel, up)
     by_speed = config.lift_gain * (speed - config.lift_speed)
-    fade = np.clip((speed - config.lift_speed) / max(config.clear_speed - config.lift_speed,
-                                                    1e-9), 0.0, 1.0)
+    # ufuncs rather than np.clip: this runs a hundred times a simulated second on two feet.
+    fade = np.minimum(np.maximum((speed - config.lift_speed)
+                                 / max(config.clear_speed - config.lift_speed, 1e-9), 0.0), 1.0)
     by_clearance = fade * (config.min_clearance - np.asarray(clearance, float))
-    return np.clip(np.maximum(by_speed, by_clearance), 0.0, config.lift_max)
+    return np.minimum(np.maximum(np.maximum(by_speed, by_clearance), 0.0), config.lift_max)
 
 
 def planar_speed(vel: np.ndarray, up: int = 2) -> np.ndarray:

@@ -82,8 +82,8 @@ def condense(A_a, A_l, b, E_a, E_l, e, eps_a: float, diag=None):
     A_a (r, n), A_l (r, k), b (r,): objective rows; E_a (m, n), E_l (m, k), e (m,): equality rows.
     Returns (P (n, k), p (n,), R (r + n, k), c (r + n,)) with a = P lam + p on the constraint
     manifold and the objective |R lam - c|^2 (the ``eps_a |a|^2`` regulariser included as its
-    last n rows). Raises numpy.linalg.LinAlgError when the equality rows are degenerate.
-    ``diag`` (d, t): the diagonal rows, appended to R and c as rows of their own.
+    last n rows; with ``diag`` (d, t), n more rows for the diagonal rows, and the objective up
+    to a constant). Raises numpy.linalg.LinAlgError when the equality rows are degenerate.
     """
     _, P, p, _, _ = _kkt(A_a, A_l, b, E_a, E_l, e, eps_a, diag)
     s = np.sqrt(eps_a)
@@ -115,7 +115,8 @@ def reduced_objective(A_a, A_l, b, E_a, E_l, e, eps_a: float, diag=None):
 
 
 class _Buffers:
-    """Preallocated arguments and results of one conic solver, bound to it without copies."""
+    """Preallocated arguments and results of one conic solver, bound to it without copies.
+    (casadi reads the memory column-major: ``h`` is symmetric, so numpy's order is the same.)"""
 
     def __init__(self, fn: ca.Function, k: int):
         self.h = np.zeros((k, k))
@@ -208,8 +209,8 @@ class CondensedQP:
         seconds = time.perf_counter() - t0
         if not np.all(np.isfinite(lam)):
             return QPResult(p, lam, False, f"{self.solver}: non-finite solution", seconds)
+        self._warm.add(k)     # a late solution is still a good start for the next solve
         if seconds > self.timeout_s:
             return QPResult(p, lam, False, f"time-out: {seconds * 1e3:.1f} ms > "
                             f"{self.timeout_s * 1e3:.0f} ms", seconds)
-        self._warm.add(k)
         return QPResult(P @ lam + p, lam, True, "", seconds)

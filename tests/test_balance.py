@@ -164,6 +164,10 @@ def test_condensed_qp_reports_failures_instead_of_raising():
     assert not slow.ok and slow.message.startswith("time-out")
     refused = qp.solve(A_a, A_l, b, E_a, E_l, e, -np.ones(A_l.shape[1]))   # ub below lb = 0
     assert not refused.ok and "daqp" in refused.message
+    # A solver that runs and fails (here on a non-convex reduced Hessian) says how.
+    failed = CondensedQP("daqp", eps_l=-1e3).solve(A_a, A_l, b, E_a, E_l, e,
+                                                   np.ones(A_l.shape[1]))
+    assert not failed.ok and "return status" in failed.message
     # A failure leaves no stale warm start behind: the next good problem solves as a fresh one.
     again = qp.solve(A_a, A_l, b, E_a, E_l, e, np.ones(A_l.shape[1]))
     fresh = CondensedQP("daqp").solve(A_a, A_l, b, E_a, E_l, e, np.ones(A_l.shape[1]))

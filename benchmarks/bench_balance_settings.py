@@ -1,0 +1,106 @@
+"""Balance-mode settings compared on recorded takes, each tracked from several start frames.
+
+    python benchmarks/bench_balance_settings.py TAKE.bvh.gz ... [--starts 0,7,15]
+        [--set com_horizontal=1,step_limit=0.3] [--set ...]
+
+Each ``--set`` is one configuration: ``BalanceConfig`` fields overridden (comma-separated
+``name=value``); the defaults always run first. Every take is tracked whole in the balance
+mode (no QP time limit, as in ``bench_balance.py --table``) from each start frame of
+``--starts``: the walker's outcome is chaotic, so a single run per take moves by a few walks
+from noise (a start a few frames later, or a rounding-level change, turns one fall into none or
+two), and only differences that hold across the starts mean anything. Printed per
+configuration: runs without a fall out of all, total falls (how many were path drift), and the
+median MPJPE of each start.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_balance import mode_config  # noqa: E402
+
+from physics import metrics  # noqa: E402
+from physics.balance import BalanceConfig, limit_blas_threads  # noqa: E402
+from physics.mjcf import build_humanoid, find_model, load_humanoid  # noqa: E402
+from physics.tracking import Tracker  # noqa: E402
+from walknet.bvh import read_bvh  # noqa: E402
+
+
+def parse_setting(text: str) -> dict:
+    """``a=1,b=0.3`` as BalanceConfig keywords; ValueError for unknown names or bad numbers."""
+    known = {f.name: f.type for f in fields(BalanceConfig)}
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in known:
+            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a BalanceConfig field")
+        out[name] = float(value)
+    return out
+
+
+def run_setting(motions, models, starts, setting: dict, progress: bool = True) -> dict:
+    runs = falls = drift = clean = 0
+    mpjpe = {s: [] for s in starts}
+    jobs = [(m, h, s) for m, h in zip(motions, models) for s in starts]
+    for motion, humanoid, start in tqdm(jobs, desc=str(setting or "defaults"), leave=False,
+                                        disable=not progress):
+        clip = motion.slice(start, motion.num_frames) if start else motion
+        tracker = Tracker(humanoid, clip, mode_config("balance", setting, offline=True))
+        result = tracker.run()
+        runs += 1
+        falls += result.falls
+        drift += result.fall_reasons.count("path drift")
+        clean += result.falls == 0
+        mpjpe[start].append(metrics.mpjpe_cm(result.physics.world_positions(),
+                                             result.placed.world_positions()))
+    return {"runs": runs, "clean": clean, "falls": falls, "drift": drift,
+            "mpjpe_median": {s: float(np.median(v)) for s, v in mpjpe.items()}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("takes", type=Path, nargs="+", help="recorded takes (.bvh or .bvh.gz)")
+    ap.add_argument("--starts", default="0,7,15",
+                    help="start frames (at 30 fps) each take is tracked from, comma-separated")
+    ap.add_argument("--set", dest="settings", action="append", default=[],
+                    help="BalanceConfig overrides, NAME=VALUE[,NAME=VALUE...]; repeatable")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        starts = [int(s) for s in args.starts.split(",")]
+        settings = [{}] + [parse_setting(s) for s in args.settings]
+    except ValueError as err:
+        ap.error(str(err))
+    if any(s < 0 for s in starts):
+        ap.error("start frames must be >= 0")
+    limit_blas_threads(1)
+    motions, models = [], []
+    for path in args.takes:
+        motion = read_bvh(path).resample(30.0)
+        if motion.num_frames <= max(starts) + 30:
+            ap.error(f"{path.name}: {motion.num_frames} frames, too short for start "
+                     f"{max(starts)}")
+        found = find_model(motion.skeleton)
+        motions.append(motion)
+        models.append(load_humanoid(found) if found is not None
+                      else load_humanoid(build_humanoid(motion.skeleton, None, motion)))
+    print(f"{len(motions)} take(s), start frames {starts}: {len(motions) * len(starts)} runs "
+          "per setting, balance mode")
+    for setting in settings:
+        r = run_setting(motions, models, starts, setting, not args.no_progress)
+        medians = ", ".join(f"{v:.1f}" for v in r["mpjpe_median"].values())
+        print(f"{str(setting or 'defaults'):48s} {r['clean']:3d}/{r['runs']} runs without a "
+              f"fall, {r['falls']} falls ({r['drift']} path drift), MPJPE medians {medians} cm",
+              flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -675,7 +675,7 @@ def _grid_jobs(grid, chosen, mode, config, take_s, gen_model, take_models, check
 def _tracker_settings(mode: str) -> dict:
     config = tracker_config(mode)
     out = asdict(config)
-    if hasattr(config, "balance"):
+    if config.balance is not None:
         out["balance"] = {k: (None if isinstance(v, float) and math.isinf(v) else v)
                           for k, v in asdict(config.balance).items()}
     return out

@@ -861,8 +861,8 @@ class BalanceTracking:
 
     def __init__(self, tracker):
         self.tracker = tracker
-        cfg = getattr(tracker.config, "balance", None) or BalanceConfig()
-        self.repair = getattr(tracker.config, "repair", None) or RepairConfig()
+        cfg = tracker.config.balance or BalanceConfig()
+        self.repair = tracker.config.repair or RepairConfig()
         model = tracker.model
         tracker.set_servo_gains(0.0)
         self.feet = foot_bodies(model, tracker.layout.sole_geoms)

@@ -115,6 +115,8 @@ class TrackerConfig:
     fall_height:   root below this fraction of its standing height counts as a fall.
     max_speed:     any joint speed above this (rad/s or m/s) counts as a numerical blow-up.
     place_on_floor: lift/lower the reference so its feet stand on the floor.
+    balance, repair: the "balance" mode's BalanceConfig and RepairConfig (None: defaults); the
+                   repair's thresholds also shape the swing-clearance repair of pd and assist.
     swing_clearance: in the "pd" and "assist" modes, a target pose's swing foot moving faster
                    than RepairConfig.clear_speed keeps at least this many metres under its lowest
                    point (:class:`physics.repair.SwingClearance`: the leg lifts it by inverse
@@ -142,6 +144,8 @@ class TrackerConfig:
     max_speed: float = 200.0
     place_on_floor: bool = True
     swing_clearance: float = 0.032
+    balance: "BalanceConfig | None" = None
+    repair: "RepairConfig | None" = None
 
     def validated(self) -> "TrackerConfig":
         if self.mode not in CONTROLLERS:
@@ -155,6 +159,14 @@ class TrackerConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"TrackerConfig.{name} must be >= 0, got {v!r}")
+        if self.balance is not None or self.repair is not None:
+            from physics.balance import BalanceConfig
+
+            for name, cls in (("balance", BalanceConfig), ("repair", RepairConfig)):
+                v = getattr(self, name)
+                if v is not None and not isinstance(v, cls):
+                    raise ValueError(f"TrackerConfig.{name} must be a {cls.__name__} or None, "
+                                     f"got {type(v).__name__}")
         if self.substeps is not None and (int(self.substeps) != self.substeps or self.substeps < 1):
             raise ValueError("TrackerConfig.substeps must be a positive integer, "
                              f"got {self.substeps}")
@@ -672,7 +684,7 @@ class Tracker:
         if self.mode not in ("pd", "assist") or self.config.swing_clearance <= 0:
             return None
         if self._clearance_repair is None:
-            base = getattr(self.config, "repair", None) or RepairConfig()
+            base = self.config.repair or RepairConfig()
             self._clearance_repair = SwingClearance(
                 self.model, self.layout.sole_geoms,
                 replace(base, lift_gain=0.0, min_clearance=self.config.swing_clearance))

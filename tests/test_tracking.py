@@ -202,6 +202,10 @@ def test_bad_settings_and_references_are_refused(model, walk):
         Tracker(model, walk, TrackerConfig(mode="dance"))
     with pytest.raises(ValueError, match="substeps"):
         Tracker(model, walk, TrackerConfig(substeps=0))
+    with pytest.raises(ValueError, match="TrackerConfig.balance must be a BalanceConfig"):
+        Tracker(model, walk, TrackerConfig(mode="balance", balance={"control_hz": 50.0}))
+    with pytest.raises(ValueError, match="TrackerConfig.repair must be a RepairConfig"):
+        Tracker(model, walk, TrackerConfig(repair=0.03))
     with pytest.raises(ValueError, match="at least 2 frames"):
         Tracker(model, walk.slice(0, 1))
     bad = walk.slice(0, 10)

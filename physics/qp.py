@@ -24,6 +24,7 @@ Hessian and gradient come from the KKT solution's multipliers instead of the red
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -146,6 +147,9 @@ class CondensedQP:
             raise ValueError(f"unknown QP solver {solver!r}; choose one of {SOLVERS}")
         if not ca.has_conic(solver):
             raise ValueError(f"casadi has no {solver!r} plugin on this machine")
+        for name, v in (("eps_a", eps_a), ("eps_l", eps_l), ("timeout_s", timeout_s)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"CondensedQP {name} must be a finite number >= 0, got {v!r}")
         self.solver = solver
         self.eps_a = float(eps_a)
         self.eps_l = float(eps_l)

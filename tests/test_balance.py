@@ -164,9 +164,11 @@ def test_condensed_qp_reports_failures_instead_of_raising():
     assert not slow.ok and slow.message.startswith("time-out")
     refused = qp.solve(A_a, A_l, b, E_a, E_l, e, -np.ones(A_l.shape[1]))   # ub below lb = 0
     assert not refused.ok and "daqp" in refused.message
-    # A solver that runs and fails (here on a non-convex reduced Hessian) says how.
-    failed = CondensedQP("daqp", eps_l=-1e3).solve(A_a, A_l, b, E_a, E_l, e,
-                                                   np.ones(A_l.shape[1]))
+    # A solver that runs and fails (here on a reduced Hessian made non-convex behind the
+    # constructor's back, which refuses a negative regulariser) says how.
+    broken = CondensedQP("daqp")
+    broken.eps_l = -1e3
+    failed = broken.solve(A_a, A_l, b, E_a, E_l, e, np.ones(A_l.shape[1]))
     assert not failed.ok and "return status" in failed.message
     # A failure leaves no stale warm start behind: the next good problem solves as a fresh one.
     again = qp.solve(A_a, A_l, b, E_a, E_l, e, np.ones(A_l.shape[1]))
@@ -187,9 +189,12 @@ def test_warm_started_solves_match_cold_ones():
         np.testing.assert_allclose(warm.a, cold.a, atol=1e-8)
 
 
-def test_unknown_solver_is_refused():
+def test_unknown_solver_and_bad_regularisers_are_refused():
     with pytest.raises(ValueError, match="unknown QP solver"):
         CondensedQP("simplex")
+    for bad in ({"eps_l": -1e-6}, {"eps_a": float("nan")}, {"timeout_s": -1.0}):
+        with pytest.raises(ValueError, match="must be a finite number >= 0"):
+            CondensedQP("daqp", **bad)
 
 
 # --------------------------------------------------------------------------------------------

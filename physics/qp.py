@@ -147,9 +147,11 @@ class CondensedQP:
             raise ValueError(f"unknown QP solver {solver!r}; choose one of {SOLVERS}")
         if not ca.has_conic(solver):
             raise ValueError(f"casadi has no {solver!r} plugin on this machine")
-        for name, v in (("eps_a", eps_a), ("eps_l", eps_l), ("timeout_s", timeout_s)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"CondensedQP {name} must be a finite number >= 0, got {v!r}")
+        for name, v, inf_ok in (("eps_a", eps_a, False), ("eps_l", eps_l, False),
+                                ("timeout_s", timeout_s, True)):    # no time limit: inf
+            if not (isinstance(v, (int, float)) and v >= 0 and (inf_ok or math.isfinite(v))):
+                raise ValueError(f"CondensedQP {name} must be a number >= 0"
+                                 f"{'' if inf_ok else ' and finite'}, got {v!r}")
         self.solver = solver
         self.eps_a = float(eps_a)
         self.eps_l = float(eps_l)

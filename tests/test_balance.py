@@ -192,9 +192,11 @@ def test_warm_started_solves_match_cold_ones():
 def test_unknown_solver_and_bad_regularisers_are_refused():
     with pytest.raises(ValueError, match="unknown QP solver"):
         CondensedQP("simplex")
-    for bad in ({"eps_l": -1e-6}, {"eps_a": float("nan")}, {"timeout_s": -1.0}):
-        with pytest.raises(ValueError, match="must be a finite number >= 0"):
+    for bad in ({"eps_l": -1e-6}, {"eps_a": float("nan")}, {"eps_a": float("inf")},
+                {"timeout_s": -1.0}, {"timeout_s": float("nan")}):
+        with pytest.raises(ValueError, match="must be a number >= 0"):
             CondensedQP("daqp", **bad)
+    CondensedQP("daqp", timeout_s=float("inf"))      # no time limit (offline runs)
 
 
 # --------------------------------------------------------------------------------------------

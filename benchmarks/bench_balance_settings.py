@@ -33,14 +33,18 @@ from walknet.bvh import read_bvh  # noqa: E402
 
 
 def parse_setting(text: str) -> dict:
-    """``a=1,b=0.3`` as BalanceConfig keywords; ValueError for unknown names or bad numbers."""
-    known = {f.name: f.type for f in fields(BalanceConfig)}
+    """``a=1,b=0.3`` as BalanceConfig keywords; ValueError for unknown names, fields that are not
+    numbers (rates, gains, weights) or bad numbers."""
+    defaults = BalanceConfig()
+    numeric = {f.name for f in fields(BalanceConfig)
+               if isinstance(getattr(defaults, f.name), float)}
     out = {}
     for item in filter(None, text.split(",")):
         name, sep, value = item.partition("=")
         name = name.strip()
-        if not sep or name not in known:
-            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a BalanceConfig field")
+        if not sep or name not in numeric:
+            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a numeric BalanceConfig "
+                             "field")
         out[name] = float(value)
     return out
 

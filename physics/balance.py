@@ -301,7 +301,7 @@ class Rows:
     def add(self, weight, A_a: np.ndarray | None, b: np.ndarray,
             lam: np.ndarray | None = None) -> None:
         """weight: scalar or one per row; A_a (r, nv) or None (zeros); lam (r, k) or None."""
-        if isinstance(weight, (float, int)):
+        if isinstance(weight, (float, int, np.number)):
             s = col = math.sqrt(weight)
         else:
             s = np.sqrt(np.asarray(weight, dtype=float))
@@ -327,7 +327,8 @@ class Rows:
 
 def cross_rows(r: np.ndarray, B: np.ndarray) -> np.ndarray:
     """(n, 3, s) cross products r[i] x B[i, :, j] of r (n, 3) with the columns of B (n, 3, s)
-    (np.cross over an inner axis costs more than the whole QP solve at these sizes)."""
+    (np.cross over an inner axis moves the axes around first: two to three times the cost at
+    these sizes)."""
     rx, ry, rz = r[:, 0, None], r[:, 1, None], r[:, 2, None]
     bx, by, bz = B[:, 0], B[:, 1], B[:, 2]
     return np.stack([ry * bz - rz * by, rz * bx - rx * bz, rx * by - ry * bx], axis=1)

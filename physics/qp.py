@@ -128,7 +128,7 @@ class _Buffers:
         self.lam_x0 = np.zeros(k)
         self.x = np.zeros(k)
         self.lam_x = np.zeros(k)
-        self.fn = fn
+        self.fn = fn            # the buffer evaluates this Function: keep it alive
         self.buf, self.trigger = fn.buffer()
         for i, name in enumerate(fn.name_in()):
             if name in ("h", "g", "lbx", "ubx", "x0", "lam_x0"):

@@ -98,14 +98,14 @@ def swing_lift(sole_vel: np.ndarray, clearance: np.ndarray, config: RepairConfig
     return np.minimum(np.maximum(np.maximum(by_speed, by_clearance), 0.0), config.lift_max)
 
 
+_PLANE = {0: (1, 2), 1: (0, 2), 2: (0, 1)}     # the floor plane's axes for each up axis
+
+
 def planar_speed(vel: np.ndarray, up: int = 2) -> np.ndarray:
     """(F,) floor-plane speeds of (F, 3) velocities."""
     v = np.asarray(vel, dtype=float)
     a, b = _PLANE[up]
     return np.hypot(v[:, a], v[:, b])
-
-
-_PLANE = {0: (1, 2), 1: (0, 2), 2: (0, 1)}     # the floor plane's axes for each up axis
 
 
 def planted_feet(ref, config: RepairConfig, up: int = 2) -> np.ndarray:

@@ -46,10 +46,12 @@ from functools import lru_cache
 
 import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from physics.qp import CondensedQP, QPResult
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_bodies, foot_lock_offsets,
-                            leg_dofs, lock_feet, planted_feet, subtree_geoms, swing_lift)
+                            flatten_rotations, leg_dofs, lock_feet, plant_offsets, planted_feet,
+                            subtree_geoms, swing_lift)
 
 log = logging.getLogger(__name__)
 
@@ -688,6 +690,18 @@ class MotionReference:
         self.model, self.fps, self.feet = model, float(fps), list(feet)
         self.repair = repair = repair or RepairConfig()
         self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
+        self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
+                           for b, gs in zip(self.feet, self._foot_geoms)]
+        # Each foot's toes: the child body with a sole geom, its own dofs and box (none: []).
+        self._toes, self._toe_geom = [], []
+        for b, gs in zip(self.feet, self._foot_geoms):
+            kids = [g for g in gs if model.body_parentid[model.geom_bodyid[g]] == b]
+            if kids:
+                tb = int(model.geom_bodyid[kids[0]])
+                self._toes.append((tb, np.flatnonzero(model.dof_bodyid == tb)))
+                self._toe_geom.append(kids[0])
+        if len(self._toes) != len(self.feet):
+            self._toes, self._toe_geom = [], []
         self._floor_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
         self.qpos = qpos.copy()
         self._kinematics()
@@ -698,14 +712,40 @@ class MotionReference:
         if np.any(self.floor_lift > 0):
             self.qpos[:, 2] += self.floor_lift
             self._kinematics()
-        # Repair: planted feet stay where they landed (the physics cannot slide them).
+        # Repair: planted feet stay where they landed (the physics cannot slide them), and rest
+        # flat on the floor, neither above nor below it (see RepairConfig).
+        legs = leg_dofs(model, self.feet)
         self.foot_lock = np.zeros_like(self.foot_pos)
         if repair.foot_lock:
             self.foot_lock = foot_lock_offsets(self.sole_vel, self._planted, fps, repair.lock_limit)
-            if np.any(self.foot_lock != 0):
-                self.qpos = lock_feet(model, self.qpos, self.feet, leg_dofs(model, self.feet),
-                                      self.foot_lock, repair)
+        turn = None
+        move = self.foot_lock.copy()
+        if repair.plant_feet:
+            turn = flatten_rotations(self.sole_up, self._planted, repair)
+            # The foot rolls about its lowest point, which stays where it is on the floor.
+            arm = self.foot_pos - self.sole_point
+            move += Rotation.from_rotvec(turn.reshape(-1, 3)).apply(
+                arm.reshape(-1, 3)).reshape(arm.shape) - arm
+        if np.any(move != 0) or (turn is not None and np.any(turn != 0)):
+            self.qpos = lock_feet(model, self.qpos, self.feet, legs, move, repair,
+                                  rotations=turn)
+            self._kinematics()
+        if repair.plant_feet and self._toes:
+            # The toes too: a flat foot box with its toes bent down still stands on the toes.
+            bodies = [b for b, _ in self._toes]
+            turn = flatten_rotations(self.toe_up, self._planted, repair)
+            if np.any(turn != 0):
+                self.qpos = lock_feet(model, self.qpos, bodies, [dofs for _, dofs in self._toes],
+                                      np.zeros_like(turn), repair, rotations=turn)
                 self._kinematics()
+        if repair.plant_feet:
+            # After the turn: the soles' heights are known only now.
+            down = np.zeros_like(self.foot_pos)
+            down[..., 2] = plant_offsets(self.foot_clearance, self._planted, fps, repair)
+            if np.any(down != 0):
+                self.qpos = lock_feet(model, self.qpos, self.feet, legs, down, repair)
+                self._kinematics()
+                self.foot_lock += down
 
     def _kinematics(self) -> None:
         """Derivatives, centre of mass and feet of every frame of ``self.qpos``."""
@@ -729,6 +769,9 @@ class MotionReference:
         self.foot_angvel = np.zeros((T, F, 3))
         self.foot_clearance = np.zeros((T, F))
         self.sole_vel = np.zeros((T, F, 3))
+        self.sole_up = np.zeros((T, F, 3))
+        self.sole_point = np.zeros((T, F, 3))
+        self.toe_up = np.zeros((T, F, 3))
         jac = np.zeros((6, nv))
         root = int(model.jnt_bodyid[0])
         for t in range(T):
@@ -738,12 +781,18 @@ class MotionReference:
             self.com[t] = d.subtree_com[root]
             for f, b in enumerate(self.feet):
                 self.foot_pos[t, f] = d.xpos[b]
+                # The sole's normal: the foot box's own z axis (physics/bodyplan.py builds it
+                # flat in the mean stance pose).
+                self.sole_up[t, f] = d.geom_xmat[self._sole_geom[f]][[2, 5, 8]]
+                if self._toe_geom:
+                    self.toe_up[t, f] = d.geom_xmat[self._toe_geom[f]][[2, 5, 8]]
                 self.foot_quat[t, f] = d.xquat[b]
                 mujoco.mj_jacBody(model, d, jac[:3], jac[3:], b)
                 vel = jac @ self.qvel[t]
                 self.foot_vel[t, f], self.foot_angvel[t, f] = vel[:3], vel[3:]
                 self.foot_clearance[t, f], g, point = clearance(model, d, self._foot_geoms[f],
                                                                 self._floor_geoms)
+                self.sole_point[t, f] = point
                 mujoco.mj_jac(model, d, jac[:3], None, point, model.geom_bodyid[g])
                 self.sole_vel[t, f] = jac[:3] @ self.qvel[t]
         dt = 1.0 / fps

@@ -65,13 +65,29 @@ class RepairConfig:
     # nor the physics output's sliding, which the balance QP already holds down.
     foot_lock: bool = False
     lock_limit: float = 0.15
+    # Planted feet onto the floor: the reference's planted foot is moved vertically by leg IK so
+    # its lowest point touches the floor (at most plant_limit m), the correction faded in and out
+    # over plant_fade_s around each stance. Why: posed on this body, recorded Bandai walks plant
+    # the left foot 0.3-1.0 cm above the floor (median over planted frames; the right one at 0),
+    # and a foot the plan holds in the air never takes the body's weight.
+    plant_feet: bool = True
+    plant_limit: float = 0.03
+    plant_fade_s: float = 0.1
+    # A planted foot whose sole is tilted less than flat_full_deg from the floor is turned flat
+    # onto it (by leg IK, before planting), less and less up to flat_max_deg. Why: posed on this
+    # body, the right foot of recorded Bandai walks stands on its toe box in mid-stance, its heel
+    # 0.2-0.7 cm up (median over such frames), so its only support is 15-20 cm ahead of the
+    # ankle. A heel strike or a push-off tilts the sole more and is left alone.
+    flat_full_deg: float = 5.0
+    flat_max_deg: float = 10.0
     lock_iterations: int = 4
     lock_damping: float = 1e-3
 
     def __post_init__(self):
         for name in ("lift_gain", "lift_speed", "lift_max", "min_clearance", "clear_speed",
                      "plant_height", "plant_speed", "early_landing_s", "early_landing_height",
-                     "floor_window_s", "lock_limit", "lock_iterations", "lock_damping"):
+                     "floor_window_s", "lock_limit", "lock_iterations", "lock_damping",
+                     "plant_limit", "plant_fade_s", "flat_full_deg", "flat_max_deg"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"RepairConfig.{name} must be a non-negative number, got {v}")
@@ -140,6 +156,74 @@ def floor_lift(clearance: np.ndarray, sole_speed: np.ndarray, fps: float,
     return uniform_filter1d(depth, size=n, mode="nearest")
 
 
+def plant_offsets(clearance: np.ndarray, planted: np.ndarray, fps: float,
+                  config: RepairConfig) -> np.ndarray:
+    """(T, F) vertical corrections (m) that put each planted foot's lowest point on the floor.
+
+    clearance: (T, F) signed distance of each reference foot's lowest point to the floor (m);
+    planted: (T, F) bool. On planted frames the correction is ``-clearance`` (down for a foot
+    that hovers, up for one below the floor), clipped to ``config.plant_limit``; outside them it
+    fades linearly from the nearest stance's edge value to zero over ``config.plant_fade_s``, so
+    a swing foot comes down onto the floor rather than jumping there.
+    """
+    c = np.asarray(clearance, dtype=float)
+    pl = np.asarray(planted, dtype=bool)
+    if c.ndim != 2 or pl.shape != c.shape:
+        raise ValueError(f"clearance and planted must have the same shape (T, F), got {c.shape} "
+                         f"and {pl.shape}")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    T, F = c.shape
+    lim = config.plant_limit
+    n = max(1, int(round(config.plant_fade_s * fps)))
+    out = np.zeros((T, F))
+    ramp = 1.0 - np.arange(1, n + 1) / (n + 1)
+    for f in range(F):
+        o = np.where(pl[:, f], np.clip(-c[:, f], -lim, lim), 0.0)
+        faded = o.copy()
+        for t in np.flatnonzero(pl[:, f]):
+            # Edges of each stance: carry its value into the swing on either side, fading.
+            if t + 1 < T and not pl[t + 1, f]:
+                k = slice(t + 1, min(T, t + 1 + n))
+                seg = ramp[: k.stop - k.start] * o[t]
+                faded[k] = np.where(pl[k, f], faded[k], _nearest(faded[k], seg))
+            if t > 0 and not pl[t - 1, f]:
+                k = slice(max(0, t - n), t)
+                seg = (ramp[: k.stop - k.start] * o[t])[::-1]
+                faded[k] = np.where(pl[k, f], faded[k], _nearest(faded[k], seg))
+        out[:, f] = faded
+    return out
+
+
+def flatten_rotations(sole_up: np.ndarray, planted: np.ndarray, config: RepairConfig
+                      ) -> np.ndarray:
+    """(T, F, 3) world rotation vectors that turn each planted foot's sole flat on the floor.
+
+    sole_up: (T, F, 3) unit normal of each foot's sole (the foot box's bottom face, pointing
+    up), in world coordinates with z up; planted: (T, F) bool. A sole tilted by less than
+    ``config.flat_full_deg`` is turned fully onto the floor, one tilted by more than
+    ``config.flat_max_deg`` not at all, in between by a linearly decreasing share.
+    """
+    n = np.asarray(sole_up, dtype=float)
+    pl = np.asarray(planted, dtype=bool)
+    if n.ndim != 3 or n.shape[2] != 3 or pl.shape != n.shape[:2]:
+        raise ValueError(f"sole_up must be (T, F, 3) and planted (T, F), got {n.shape} and "
+                         f"{pl.shape}")
+    axis = np.cross(n, [0.0, 0.0, 1.0])
+    sin = np.linalg.norm(axis, axis=-1)
+    tilt = np.degrees(np.arctan2(sin, n[..., 2]))
+    full, most = config.flat_full_deg, config.flat_max_deg
+    share = np.clip((most - tilt) / max(most - full, 1e-9), 0.0, 1.0) * pl
+    angle = np.radians(tilt) * share
+    return axis * (angle / np.maximum(sin, 1e-12))[..., None]
+
+
+def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Elementwise the one of ``a``, ``b`` with the larger magnitude (two fades that overlap in a
+    short swing: the stronger one)."""
+    return np.where(np.abs(b) > np.abs(a), b, a)
+
+
 def foot_lock_offsets(sole_vel: np.ndarray, planted: np.ndarray, fps: float, limit: float,
                       up: int = 2) -> np.ndarray:
     """(T, F, 3) floor-plane corrections that keep each planted foot from sliding.
@@ -188,11 +272,13 @@ def foot_lock_offsets(sole_vel: np.ndarray, planted: np.ndarray, fps: float, lim
 
 
 def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarray],
-              offsets: np.ndarray, config: RepairConfig, data=None) -> np.ndarray:
-    """(T, nq) ``qpos`` with each foot body moved by ``offsets`` (T, F, 3) and its orientation
-    kept, by damped least squares on that foot's ``leg_dofs`` (MuJoCo's Jacobians); the rest of
-    the body is untouched. Frames with no correction are copied as they are. Where the leg cannot
-    reach, the foot gets as close as the damping allows (best effort, never a jump elsewhere).
+              offsets: np.ndarray, config: RepairConfig, data=None,
+              rotations: np.ndarray | None = None) -> np.ndarray:
+    """(T, nq) ``qpos`` with each foot body moved by ``offsets`` (T, F, 3) and turned by
+    ``rotations`` (T, F, 3 world rotation vectors; None: orientation kept), by damped least
+    squares on that foot's ``leg_dofs`` (MuJoCo's Jacobians); the rest of the body is untouched.
+    Frames with no correction are copied as they are. Where the leg cannot reach, the foot gets
+    as close as the damping allows (best effort, never a jump elsewhere).
     ``data``: an MjData of ``model`` to work in (a caller that repairs every frame keeps one).
     """
     q = np.array(qpos, dtype=float)
@@ -200,15 +286,24 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
     jac = np.zeros((6, model.nv))
     dq = np.zeros(model.nv)
     rerr = np.zeros(3)
+    turn = np.zeros(4)
     lam = config.lock_damping
     for t in range(len(q)):
-        active = [f for f in range(len(feet)) if np.any(offsets[t, f] != 0.0)]
+        active = [f for f in range(len(feet)) if np.any(offsets[t, f] != 0.0)
+                  or (rotations is not None and np.any(rotations[t, f] != 0.0))]
         if not active:
             continue
         d.qpos[:] = q[t]
         mujoco.mj_kinematics(model, d)
         mujoco.mj_comPos(model, d)      # the Jacobians need cdof
-        goals = [(d.xpos[feet[f]] + offsets[t, f], d.xquat[feet[f]].copy()) for f in active]
+        goals = []
+        for f in active:
+            quat = d.xquat[feet[f]].copy()
+            if rotations is not None and np.any(rotations[t, f] != 0.0):
+                angle = float(np.linalg.norm(rotations[t, f]))
+                mujoco.mju_axisAngle2Quat(turn, rotations[t, f] / angle, angle)
+                mujoco.mju_mulQuat(quat, turn, d.xquat[feet[f]])
+            goals.append((d.xpos[feet[f]] + offsets[t, f], quat))
         for _ in range(int(config.lock_iterations)):
             dq[:] = 0.0
             for f, (pos, quat) in zip(active, goals):

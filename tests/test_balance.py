@@ -19,8 +19,8 @@ from physics.balance import (BalanceConfig, BalanceController, MotionReference, 
                              pyramid_basis_batch, step_offset)
 from physics.mjcf import build_humanoid, load_humanoid
 from physics.qp import CondensedQP, condense, reduced_objective
-from physics.repair import (RepairConfig, floor_lift, foot_lock_offsets, lock_feet, planted_feet,
-                            swing_lift)
+from physics.repair import (RepairConfig, flatten_rotations, floor_lift, foot_lock_offsets,
+                            lock_feet, plant_offsets, planted_feet, swing_lift)
 from physics.tracking import Tracker, TrackerConfig
 from walknet.synthetic import make_walk
 
@@ -307,6 +307,103 @@ def test_lock_feet_moves_the_foot_by_its_offset_and_keeps_its_orientation(humano
     np.testing.assert_allclose(q[:, :7], ref.qpos[:, :7])                       # root kept
 
 
+def test_plant_offsets_put_planted_soles_on_the_floor_and_fade_around_each_stance():
+    fps, T = 10.0, 12
+    clearance = np.full((T, 2), 0.05)
+    planted = np.zeros((T, 2), bool)
+    clearance[3:7, 0], planted[3:7, 0] = 0.008, True     # foot 0 stands 8 mm above the floor
+    clearance[:, 1], planted[:, 1] = -0.1, True          # foot 1 deep below it, always planted
+    cfg = RepairConfig(plant_limit=0.03, plant_fade_s=0.2)
+    off = plant_offsets(clearance, planted, fps, cfg)
+    np.testing.assert_allclose(off[3:7, 0], -0.008)       # down onto the floor while planted
+    np.testing.assert_allclose(off[1:3, 0], [-0.008 / 3, -0.016 / 3])   # faded in before ...
+    np.testing.assert_allclose(off[7:9, 0], [-0.016 / 3, -0.008 / 3])   # ... and out after
+    assert np.all(off[[0, 9, 10, 11], 0] == 0.0)
+    np.testing.assert_allclose(off[:, 1], 0.03)           # up, at most plant_limit
+    with pytest.raises(ValueError, match="shape"):
+        plant_offsets(clearance, planted[:5], fps, cfg)
+
+
+def test_flatten_rotations_turn_slightly_tilted_planted_soles_flat_and_leave_steep_ones():
+    cfg = RepairConfig(flat_full_deg=5.0, flat_max_deg=10.0)
+
+    def sole(deg):          # a sole pitched by ``deg`` about the world y axis
+        a = np.radians(deg)
+        return [np.sin(a), 0.0, np.cos(a)]
+
+    up = np.array([[sole(3.0), sole(7.5)], [sole(20.0), sole(3.0)]])
+    planted = np.array([[True, True], [True, False]])
+    rot = flatten_rotations(up, planted, cfg)
+    from scipy.spatial.transform import Rotation
+    turned = Rotation.from_rotvec(rot[0, 0]).apply(up[0, 0])
+    np.testing.assert_allclose(turned, [0, 0, 1], atol=1e-12)      # 3 deg: fully flat
+    assert np.degrees(np.linalg.norm(rot[0, 1])) == pytest.approx(3.75)   # halfway share
+    assert not np.any(rot[1])        # a heel strike's 20 deg, and a swinging foot: untouched
+
+
+def test_lock_feet_turns_a_foot_by_its_rotation(humanoid_xml):
+    from physics.frames import motion_to_qpos
+    from scipy.spatial.transform import Rotation
+
+    hum = load_humanoid(humanoid_xml)
+    model = hum.model
+    feet = foot_bodies(model, hum.layout.sole_geoms)
+    walk = make_walk(seconds=0.2)
+    qpos = motion_to_qpos(hum.layout, walk.rotations, walk.translations)
+    rot = np.zeros((len(qpos), len(feet), 3))
+    rot[:, 1, 1] = np.radians(4.0)
+    q = lock_feet(model, qpos, feet, leg_dofs(model, feet), np.zeros_like(rot), RepairConfig(),
+                  rotations=rot)
+    d0, d1 = mujoco.MjData(model), mujoco.MjData(model)
+    d0.qpos[:], d1.qpos[:] = qpos[2], q[2]
+    mujoco.mj_kinematics(model, d0)
+    mujoco.mj_kinematics(model, d1)
+    b = feet[1]
+    xyzw = lambda wxyz: np.r_[wxyz[1:], wxyz[0]]
+    turn = Rotation.from_quat(xyzw(d1.xquat[b])) * Rotation.from_quat(xyzw(d0.xquat[b])).inv()
+    np.testing.assert_allclose(turn.as_rotvec(), [0, np.radians(4.0), 0], atol=2e-3)
+    np.testing.assert_allclose(d1.xpos[b], d0.xpos[b], atol=2e-3)       # turned in place
+    np.testing.assert_allclose(d1.xpos[feet[0]], d0.xpos[feet[0]], atol=1e-9)
+
+
+def test_planted_reference_feet_stand_flat_on_the_floor(humanoid_xml):
+    from physics.frames import motion_to_qpos
+
+    hum = load_humanoid(humanoid_xml)
+    model = hum.model
+    walk = make_walk(seconds=2.0)
+    qpos = motion_to_qpos(hum.layout, walk.rotations, walk.translations)
+    feet = foot_bodies(model, hum.layout.sole_geoms)
+    legs = leg_dofs(model, feet)
+    # Knees bent (the synthetic walk's stance leg is straight, so no foot of it can go lower):
+    # both feet drawn 3 cm up by the legs, then the body lowered 3 cm.
+    up = np.zeros((len(qpos), len(feet), 3))
+    up[..., 2] = 0.03
+    bent = lock_feet(model, qpos, feet, legs, up, RepairConfig(lock_iterations=8))
+    bent[:, 2] -= 0.03
+    # Both ankles flexed 3 degrees more: the planted soles tilt and leave the floor.
+    ankles = [model.jnt_qposadr[model.body_jntadr[b]] for b in feet]     # each foot's y hinge
+    assert all(model.joint(model.body_jntadr[b]).name.endswith("_y") for b in feet)
+    bent[:, ankles] += np.radians(3.0)
+    plain = MotionReference(model, bent, walk.fps, feet, RepairConfig(plant_feet=False))
+    fixed = MotionReference(model, bent, walk.fps, feet)
+    stance = plain._planted & fixed._planted
+    assert stance.sum() > 10
+
+    def tilt(ref):
+        return np.degrees(np.arccos(np.clip(ref.sole_up[..., 2], -1, 1)))[stance]
+
+    assert np.median(tilt(plain)) > 2.5
+    assert np.median(tilt(fixed)) < 0.2
+    assert np.median(np.abs(fixed.foot_clearance[stance])) < 0.001
+    # Only the legs and toes moved, the root only by the floor repair's lift.
+    toes = np.flatnonzero(np.isin(model.body_parentid[model.dof_bodyid], feet))
+    moved = np.concatenate(legs + [toes])
+    others = np.setdiff1d(np.arange(6, model.nv), moved) + 1      # those hinges' qpos
+    np.testing.assert_allclose(fixed.qpos[:, others], bent[:, others])
+    np.testing.assert_allclose(fixed.qpos[:, 3:7], bent[:, 3:7])
+
+
 def test_foot_lock_on_a_motion_reference_slows_its_planted_soles(humanoid_xml):
     from physics.frames import motion_to_qpos
 
@@ -350,8 +447,8 @@ def test_motion_reference_interpolates_and_finds_the_feet(humanoid_xml):
     qpos = motion_to_qpos(hum.layout, walk.rotations, walk.translations)
     feet = foot_bodies(hum.model, hum.layout.sole_geoms)
     assert len(feet) == 2
-    ref = MotionReference(hum.model, qpos, walk.fps, feet)
-    # The only change to the frames is the floor repair's lift of the root.
+    ref = MotionReference(hum.model, qpos, walk.fps, feet, RepairConfig(plant_feet=False))
+    # Without the planting repair the only change to the frames is the floor repair's lift.
     np.testing.assert_allclose(ref.qpos[:, 2] - qpos[:, 2], ref.floor_lift, atol=1e-12)
     np.testing.assert_allclose(np.delete(ref.qpos, 2, axis=1), np.delete(qpos, 2, axis=1))
     np.testing.assert_allclose(ref.at(1 / walk.fps).qpos, ref.qpos[1], atol=1e-9)
@@ -381,8 +478,15 @@ def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):
     state = stream.at(4.5 / walk.fps)
     assert state.time_to_plant is None
     full = MotionReference(hum.model, qpos, walk.fps, feet).at(4.5 / walk.fps)
-    np.testing.assert_allclose(np.delete(state.qpos, 2), np.delete(full.qpos, 2), atol=1e-9)
-    assert abs(state.qpos[2] - full.qpos[2]) < 0.01     # floor repairs of different windows
+    # The floor and planting repairs see different windows: the root's height and the legs may
+    # differ a little, nothing else.
+    model = hum.model
+    legs = np.concatenate(leg_dofs(model, feet)
+                          + [np.flatnonzero(np.isin(model.body_parentid[model.dof_bodyid], feet))])
+    rest = np.setdiff1d(np.arange(model.nq), np.r_[2, legs + 1])
+    np.testing.assert_allclose(state.qpos[rest], full.qpos[rest], atol=1e-9)
+    np.testing.assert_allclose(state.qpos[legs + 1], full.qpos[legs + 1], atol=0.01)
+    assert abs(state.qpos[2] - full.qpos[2]) < 0.01
 
 
 # --------------------------------------------------------------------------------------------

@@ -867,10 +867,15 @@ class StreamReference:
 
     def __init__(self, model: mujoco.MjModel, fps: float, feet: list[int],
                  repair: RepairConfig | None = None, window: int = 6):
-        # The foot lock needs a stance's landing frame, which a short window may not hold.
-        if repair is not None and repair.foot_lock:
+        # The foot lock needs a stance's landing frame, which a short window may not hold; the
+        # planting repair fades in before a landing the stream has not shown yet, and re-solving
+        # its inverse kinematics over the window every frame cost 7 ms a frame (the balance
+        # tracker's real-time factor on the default checkpoint's walk fell from 6.0 to 2.5).
+        repair = repair or RepairConfig()
+        if repair.foot_lock:
             log.info("foot_lock is not applied to a live stream (no landing frame to lock to)")
-            repair = dataclasses.replace(repair, foot_lock=False)
+        if repair.foot_lock or repair.plant_feet:
+            repair = dataclasses.replace(repair, foot_lock=False, plant_feet=False)
         self.model, self.fps, self.feet, self.repair = model, float(fps), feet, repair
         self.window = int(window)
         self._frames: list[np.ndarray] = []

@@ -15,6 +15,11 @@ controller therefore follows a repaired reference and the metrics report the dif
   (``floor_lift``; a push-off toe dipping deeper is not a reason to lift the body);
 * which foot the reference stands on (``planted_feet``: near the floor and slow) decides which
   contacts the balance QP may lean on;
+* a planted foot stands flat on the floor: one whose sole is tilted a few degrees is rolled flat
+  about its lowest point, then moved vertically until that point touches the floor, by inverse
+  kinematics on the leg, the correction fading in before each stance and out after it
+  (``flatten_rotations``, ``plant_offsets``; balance mode on a whole Motion, not on a live
+  stream);
 * a foot that touches keeps its contact where it landed: the balance QP holds every contact point
   of a standing foot still (physics/balance.py), whatever the reference's foot does;
 * optionally (``RepairConfig.foot_lock``) the reference itself stops sliding: while it plants a

@@ -51,7 +51,7 @@ from scipy.spatial.transform import Rotation
 from physics.qp import CondensedQP, QPResult
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_bodies, foot_lock_offsets,
                             flatten_rotations, leg_dofs, lock_feet, plant_offsets, planted_feet,
-                            subtree_geoms, swing_lift)
+                            subtree_geoms, swing_lift, toe_bodies)
 
 log = logging.getLogger(__name__)
 
@@ -692,16 +692,7 @@ class MotionReference:
         self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
         self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
                            for b, gs in zip(self.feet, self._foot_geoms)]
-        # Each foot's toes: the child body with a sole geom, its own dofs and box (none: []).
-        self._toes, self._toe_geom = [], []
-        for b, gs in zip(self.feet, self._foot_geoms):
-            kids = [g for g in gs if model.body_parentid[model.geom_bodyid[g]] == b]
-            if kids:
-                tb = int(model.geom_bodyid[kids[0]])
-                self._toes.append((tb, np.flatnonzero(model.dof_bodyid == tb)))
-                self._toe_geom.append(kids[0])
-        if len(self._toes) != len(self.feet):
-            self._toes, self._toe_geom = [], []
+        self._toes = toe_bodies(model, self.feet)
         self._floor_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
         self.qpos = qpos.copy()
         self._kinematics()
@@ -714,38 +705,44 @@ class MotionReference:
             self._kinematics()
         # Repair: planted feet stay where they landed (the physics cannot slide them), and rest
         # flat on the floor, neither above nor below it (see RepairConfig).
-        legs = leg_dofs(model, self.feet)
         self.foot_lock = np.zeros_like(self.foot_pos)
         if repair.foot_lock:
             self.foot_lock = foot_lock_offsets(self.sole_vel, self._planted, fps, repair.lock_limit)
-        turn = None
-        move = self.foot_lock.copy()
         if repair.plant_feet:
-            turn = flatten_rotations(self.sole_up, self._planted, repair)
-            # The foot rolls about its lowest point, which stays where it is on the floor.
-            arm = self.foot_pos - self.sole_point
-            move += Rotation.from_rotvec(turn.reshape(-1, 3)).apply(
-                arm.reshape(-1, 3)).reshape(arm.shape) - arm
-        if np.any(move != 0) or (turn is not None and np.any(turn != 0)):
-            self.qpos = lock_feet(model, self.qpos, self.feet, legs, move, repair,
-                                  rotations=turn)
-            self._kinematics()
-        if repair.plant_feet and self._toes:
-            # The toes too: a flat foot box with its toes bent down still stands on the toes.
-            bodies = [b for b, _ in self._toes]
-            turn = flatten_rotations(self.toe_up, self._planted, repair)
-            if np.any(turn != 0):
-                self.qpos = lock_feet(model, self.qpos, bodies, [dofs for _, dofs in self._toes],
-                                      np.zeros_like(turn), repair, rotations=turn)
-                self._kinematics()
-        if repair.plant_feet:
-            # After the turn: the soles' heights are known only now.
-            down = np.zeros_like(self.foot_pos)
-            down[..., 2] = plant_offsets(self.foot_clearance, self._planted, fps, repair)
-            if np.any(down != 0):
-                self.qpos = lock_feet(model, self.qpos, self.feet, legs, down, repair)
-                self._kinematics()
-                self.foot_lock += down
+            self._plant_feet()
+        elif np.any(self.foot_lock != 0):
+            self._move_feet(self.foot_lock)
+
+    def _move_feet(self, offsets: np.ndarray, rotations: np.ndarray | None = None,
+                   toes: bool = False) -> None:
+        """Feet (or their toes) moved by (T, F, 3) offsets and turned by world rotation vectors,
+        by inverse kinematics (:func:`lock_feet`); the kinematics recomputed."""
+        if not (np.any(offsets != 0) or (rotations is not None and np.any(rotations != 0))):
+            return
+        if toes:
+            bodies, dofs = [t[0] for t in self._toes], [t[1] for t in self._toes]
+        else:
+            bodies, dofs = self.feet, leg_dofs(self.model, self.feet)
+        self.qpos = lock_feet(self.model, self.qpos, bodies, dofs, offsets, self.repair,
+                              rotations=rotations)
+        self._kinematics()
+
+    def _plant_feet(self) -> None:
+        """Planted feet rolled flat about their lowest point (the foot lock's offsets applied
+        with it), their toes turned flat, then moved onto the floor."""
+        turn = flatten_rotations(self.sole_up, self._planted, self.repair)
+        arm = self.foot_pos - self.sole_point
+        roll = Rotation.from_rotvec(turn.reshape(-1, 3)).apply(arm.reshape(-1, 3))
+        self._move_feet(self.foot_lock + roll.reshape(arm.shape) - arm, turn)
+        if self._toes:
+            # A flat foot box with its toes bent down still stands on the toes.
+            turn = flatten_rotations(self.toe_up, self._planted, self.repair)
+            self._move_feet(np.zeros_like(turn), turn, toes=True)
+        # Only now are the soles' heights known.
+        down = np.zeros_like(self.foot_pos)
+        down[..., 2] = plant_offsets(self.foot_clearance, self._planted, self.fps, self.repair)
+        self._move_feet(down)
+        self.foot_lock += down
 
     def _kinematics(self) -> None:
         """Derivatives, centre of mass and feet of every frame of ``self.qpos``."""
@@ -784,8 +781,8 @@ class MotionReference:
                 # The sole's normal: the foot box's own z axis (physics/bodyplan.py builds it
                 # flat in the mean stance pose).
                 self.sole_up[t, f] = d.geom_xmat[self._sole_geom[f]][[2, 5, 8]]
-                if self._toe_geom:
-                    self.toe_up[t, f] = d.geom_xmat[self._toe_geom[f]][[2, 5, 8]]
+                if self._toes:
+                    self.toe_up[t, f] = d.geom_xmat[self._toes[f][2]][[2, 5, 8]]
                 self.foot_quat[t, f] = d.xquat[b]
                 mujoco.mj_jacBody(model, d, jac[:3], jac[3:], b)
                 vel = jac @ self.qvel[t]

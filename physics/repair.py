@@ -343,6 +343,20 @@ def leg_dofs(model: mujoco.MjModel, feet: list[int]) -> list[np.ndarray]:
     return out
 
 
+def toe_bodies(model: mujoco.MjModel, feet: list[int]) -> list[tuple[int, np.ndarray, int]]:
+    """Per foot, its toes: (body id, that body's dofs, its first geom), the child body of the foot
+    that has a geom; an empty list when some foot has none."""
+    out = []
+    for b in feet:
+        kids = [g for g in range(model.ngeom)
+                if model.body_parentid[model.geom_bodyid[g]] == b and model.geom_bodyid[g] != b]
+        if not kids:
+            return []
+        tb = int(model.geom_bodyid[kids[0]])
+        out.append((tb, np.flatnonzero(model.dof_bodyid == tb), kids[0]))
+    return out
+
+
 def subtree_geoms(model: mujoco.MjModel, body: int) -> list[int]:
     """Geoms of ``body`` and of every body below it."""
     out = []

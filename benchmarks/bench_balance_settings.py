@@ -3,8 +3,9 @@
     python benchmarks/bench_balance_settings.py TAKE.bvh.gz ... [--starts 0,7,15]
         [--set com_horizontal=1,step_limit=0.3] [--set ...]
 
-Each ``--set`` is one configuration: ``BalanceConfig`` fields overridden (comma-separated
-``name=value``); the defaults always run first. Every take is tracked whole in the balance
+Each ``--set`` is one configuration: ``BalanceConfig`` or ``RepairConfig`` fields overridden
+(comma-separated ``name=value``; a switch such as ``plant_feet`` takes 0 or 1); the defaults
+always run first. Every take is tracked whole in the balance
 mode (no QP time limit, as in ``bench_balance.py --table``) from each start frame of
 ``--starts``: the walker's outcome is chaotic, so a single run per take moves by a few walks
 from noise (a start a few frames later, or a rounding-level change, turns one fall into none or
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,25 +29,46 @@ from bench_balance import mode_config  # noqa: E402
 from physics import metrics  # noqa: E402
 from physics.balance import BalanceConfig, limit_blas_threads  # noqa: E402
 from physics.mjcf import build_humanoid, find_model, load_humanoid  # noqa: E402
+from physics.repair import RepairConfig  # noqa: E402
 from physics.tracking import Tracker  # noqa: E402
 from walknet.bvh import read_bvh  # noqa: E402
 
 
+def _settable(cls) -> dict[str, type]:
+    """The numeric and on/off fields of a config dataclass, by name."""
+    defaults = cls()
+    return {f.name: type(getattr(defaults, f.name)) for f in fields(cls)
+            if type(getattr(defaults, f.name)) in (float, bool)}
+
+
 def parse_setting(text: str) -> dict:
-    """``a=1,b=0.3`` as BalanceConfig keywords; ValueError for unknown names, fields that are not
-    numbers (rates, gains, weights) or bad numbers."""
-    defaults = BalanceConfig()
-    numeric = {f.name for f in fields(BalanceConfig)
-               if isinstance(getattr(defaults, f.name), float)}
+    """``a=1,b=0.3`` as BalanceConfig / RepairConfig keywords; ValueError for unknown names,
+    fields that are neither numbers (rates, gains, weights) nor switches, or bad values."""
+    known = {**_settable(BalanceConfig), **_settable(RepairConfig)}
     out = {}
     for item in filter(None, text.split(",")):
         name, sep, value = item.partition("=")
         name = name.strip()
-        if not sep or name not in numeric:
-            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a numeric BalanceConfig "
-                             "field")
-        out[name] = float(value)
+        if not sep or name not in known:
+            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a numeric or on/off "
+                             "BalanceConfig or RepairConfig field")
+        if known[name] is bool:
+            if value.strip() not in ("0", "1"):
+                raise ValueError(f"{item!r}: {name} is a switch, 0 or 1")
+            out[name] = value.strip() == "1"
+        else:
+            out[name] = float(value)
     return out
+
+
+def tracker_config(setting: dict):
+    """The offline balance-mode TrackerConfig of one ``parse_setting`` result."""
+    repair = {k: v for k, v in setting.items() if k in _settable(RepairConfig)}
+    balance = {k: v for k, v in setting.items() if k not in repair}
+    cfg = mode_config("balance", balance, offline=True)
+    if repair:
+        cfg.repair = replace(cfg.repair or RepairConfig(), **repair)
+    return cfg
 
 
 def run_setting(motions, models, starts, setting: dict, progress: bool = True) -> dict:
@@ -56,7 +78,7 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True) -
     for motion, humanoid, start in tqdm(jobs, desc=str(setting or "defaults"), leave=False,
                                         disable=not progress):
         clip = motion.slice(start, motion.num_frames) if start else motion
-        tracker = Tracker(humanoid, clip, mode_config("balance", setting, offline=True))
+        tracker = Tracker(humanoid, clip, tracker_config(setting))
         result = tracker.run()
         runs += 1
         falls += result.falls
@@ -74,7 +96,7 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", default="0,7,15",
                     help="start frames (at 30 fps) each take is tracked from, comma-separated")
     ap.add_argument("--set", dest="settings", action="append", default=[],
-                    help="BalanceConfig overrides, NAME=VALUE[,NAME=VALUE...]; repeatable")
+                    help="BalanceConfig / RepairConfig overrides, NAME=VALUE[,NAME=VALUE...]; repeatable")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:

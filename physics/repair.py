@@ -70,23 +70,25 @@ class RepairConfig:
     # nor the physics output's sliding, which the balance QP already holds down.
     foot_lock: bool = False
     lock_limit: float = 0.15
+    lock_iterations: int = 4
+    lock_damping: float = 1e-3
     # Planted feet onto the floor: the reference's planted foot is moved vertically by leg IK so
     # its lowest point touches the floor (at most plant_limit m), the correction faded in and out
     # over plant_fade_s around each stance. Why: posed on this body, recorded Bandai walks plant
-    # the left foot 0.3-1.0 cm above the floor (median over planted frames; the right one at 0),
-    # and a foot the plan holds in the air never takes the body's weight.
+    # the left foot above the floor (median over a take's planted frames 0-0.8 cm in dataset-2,
+    # 0.3-1.0 cm in dataset-1; the right one at 0), and a foot the plan holds in the air never
+    # takes the body's weight.
     plant_feet: bool = True
     plant_limit: float = 0.03
     plant_fade_s: float = 0.1
-    # A planted foot whose sole is tilted less than flat_full_deg from the floor is turned flat
-    # onto it (by leg IK, before planting), less and less up to flat_max_deg. Why: posed on this
-    # body, the right foot of recorded Bandai walks stands on its toe box in mid-stance, its heel
-    # 0.2-0.7 cm up (median over such frames), so its only support is 15-20 cm ahead of the
-    # ankle. A heel strike or a push-off tilts the sole more and is left alone.
+    # With plant_feet, a planted foot whose sole is tilted less than flat_full_deg from the floor
+    # is first rolled flat onto it about its lowest point (foot box and toes), less and less up to
+    # flat_max_deg. Why: posed on this body, the right foot of recorded Bandai walks stands on
+    # its toe box in mid-stance, its sole tilted about 3 degrees and its heel 0.2-0.7 cm up
+    # (median over such frames), so its only support is 18-21 cm ahead of the ankle. A heel
+    # strike or a push-off tilts the sole more and is left alone.
     flat_full_deg: float = 5.0
     flat_max_deg: float = 10.0
-    lock_iterations: int = 4
-    lock_damping: float = 1e-3
 
     def __post_init__(self):
         for name in ("lift_gain", "lift_speed", "lift_max", "min_clearance", "clear_speed",
@@ -96,6 +98,9 @@ class RepairConfig:
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"RepairConfig.{name} must be a non-negative number, got {v}")
+        if self.flat_max_deg < self.flat_full_deg:
+            raise ValueError(f"RepairConfig.flat_max_deg ({self.flat_max_deg}) must be at least "
+                             f"flat_full_deg ({self.flat_full_deg})")
 
 
 def swing_lift(sole_vel: np.ndarray, clearance: np.ndarray, config: RepairConfig,

@@ -426,6 +426,10 @@ def test_foot_lock_on_a_motion_reference_slows_its_planted_soles(humanoid_xml):
 def test_repair_config_refuses_negative_values():
     with pytest.raises(ValueError, match="lift_gain"):
         RepairConfig(lift_gain=-1.0)
+    with pytest.raises(ValueError, match="plant_limit"):
+        RepairConfig(plant_limit=float("nan"))
+    with pytest.raises(ValueError, match="flat_max_deg"):
+        RepairConfig(flat_full_deg=8.0, flat_max_deg=4.0)
 
 
 def test_balance_config_refuses_bad_values():

@@ -30,6 +30,16 @@ def humanoid_xml():
     return build_humanoid(make_walk().skeleton, None, make_walk(seconds=3.0))
 
 
+def walk_on(humanoid_xml, seconds: float, **walk):
+    """(model, feet, qpos, fps): a synthetic walk of ``seconds`` posed on the test humanoid."""
+    from physics.frames import motion_to_qpos
+
+    hum = load_humanoid(humanoid_xml)
+    motion = make_walk(seconds=seconds, **walk)
+    qpos = motion_to_qpos(hum.layout, motion.rotations, motion.translations)
+    return hum.model, foot_bodies(hum.model, hum.layout.sole_geoms), qpos, motion.fps
+
+
 # --------------------------------------------------------------------------------------------
 # Friction pyramid
 
@@ -286,14 +296,8 @@ def test_foot_lock_undoes_a_planted_slide_and_fades_out_over_the_swing():
 
 
 def test_lock_feet_moves_the_foot_by_its_offset_and_keeps_its_orientation(humanoid_xml):
-    from physics.frames import motion_to_qpos
-
-    hum = load_humanoid(humanoid_xml)
-    model = hum.model
-    feet = foot_bodies(model, hum.layout.sole_geoms)
-    walk = make_walk(seconds=0.2)
-    qpos = motion_to_qpos(hum.layout, walk.rotations, walk.translations)
-    ref = MotionReference(model, qpos, walk.fps, feet)
+    model, feet, qpos, fps = walk_on(humanoid_xml, 0.2)
+    ref = MotionReference(model, qpos, fps, feet)
     off = np.zeros((len(ref.qpos), len(feet), 3))
     off[:, 0, 0] = 0.03
     q = lock_feet(model, ref.qpos, feet, leg_dofs(model, feet), off, RepairConfig())
@@ -342,14 +346,9 @@ def test_flatten_rotations_turn_slightly_tilted_planted_soles_flat_and_leave_ste
 
 
 def test_lock_feet_turns_a_foot_by_its_rotation(humanoid_xml):
-    from physics.frames import motion_to_qpos
     from scipy.spatial.transform import Rotation
 
-    hum = load_humanoid(humanoid_xml)
-    model = hum.model
-    feet = foot_bodies(model, hum.layout.sole_geoms)
-    walk = make_walk(seconds=0.2)
-    qpos = motion_to_qpos(hum.layout, walk.rotations, walk.translations)
+    model, feet, qpos, _ = walk_on(humanoid_xml, 0.2)
     rot = np.zeros((len(qpos), len(feet), 3))
     rot[:, 1, 1] = np.radians(4.0)
     q = lock_feet(model, qpos, feet, leg_dofs(model, feet), np.zeros_like(rot), RepairConfig(),
@@ -367,13 +366,7 @@ def test_lock_feet_turns_a_foot_by_its_rotation(humanoid_xml):
 
 
 def test_planted_reference_feet_stand_flat_on_the_floor(humanoid_xml):
-    from physics.frames import motion_to_qpos
-
-    hum = load_humanoid(humanoid_xml)
-    model = hum.model
-    walk = make_walk(seconds=2.0)
-    qpos = motion_to_qpos(hum.layout, walk.rotations, walk.translations)
-    feet = foot_bodies(model, hum.layout.sole_geoms)
+    model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
     legs = leg_dofs(model, feet)
     # Knees bent (the synthetic walk's stance leg is straight, so no foot of it can go lower):
     # both feet drawn 3 cm up by the legs, then the body lowered 3 cm.
@@ -385,8 +378,8 @@ def test_planted_reference_feet_stand_flat_on_the_floor(humanoid_xml):
     ankles = [model.jnt_qposadr[model.body_jntadr[b]] for b in feet]     # each foot's y hinge
     assert all(model.joint(model.body_jntadr[b]).name.endswith("_y") for b in feet)
     bent[:, ankles] += np.radians(3.0)
-    plain = MotionReference(model, bent, walk.fps, feet, RepairConfig(plant_feet=False))
-    fixed = MotionReference(model, bent, walk.fps, feet)
+    plain = MotionReference(model, bent, fps, feet, RepairConfig(plant_feet=False))
+    fixed = MotionReference(model, bent, fps, feet)
     stance = plain._planted & fixed._planted
     assert stance.sum() > 10
 

@@ -474,6 +474,7 @@ def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):
         stream.push(i / walk.fps, qpos[i], qpos[i + 1])
     state = stream.at(4.5 / walk.fps)
     assert state.time_to_plant is None
+    assert not stream.repair.plant_feet      # it looks ahead of the stream: off for a live one
     full = MotionReference(hum.model, qpos, walk.fps, feet).at(4.5 / walk.fps)
     # The floor and planting repairs see different windows: the root's height and the legs may
     # differ a little, nothing else.

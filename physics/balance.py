@@ -85,13 +85,13 @@ class BalanceConfig:
     com_kd: float = 14.739717
     w_com: float = 10.798297
     # Horizontal centre-of-mass rows weigh com_horizontal times the vertical one, and a swing
-    # foot may land up to step_limit m from the reference's landing point. On the 22 recorded
-    # Bandai walks of benchmarks/results/tracking_table.txt, 5 and 0.8 left 15 walks without a
-    # fall (14 falls, pushes survived 24 of 44) where 1 and 0.3 left 8 (38 falls, 36 of them
-    # path drift; pushes 10 of 44): the walker comes back onto the reference's path instead of
-    # drifting off it sideways. Tracked from three start frames each
-    # (benchmarks/results/balance_settings.txt): 40 of 66 runs without a fall against 23, 41
-    # falls against 114. 3-5 with 0.5-1.2 measured alike; 8, or 1.5 for the step gain, worse;
+    # foot may land up to step_limit m from the reference's landing point. Measured before the
+    # planting repair (RepairConfig.plant_feet) on the 22 recorded Bandai walks of
+    # benchmarks/results/tracking_table.txt: 5 and 0.8 left 15 walks without a fall (14 falls,
+    # pushes survived 24 of 44) where 1 and 0.3 left 8 (38 falls, 36 of them path drift; pushes
+    # 10 of 44): the walker comes back onto the reference's path instead of drifting off it
+    # sideways. Tracked from three start frames each: 40 of 66 runs without a fall against 23,
+    # 41 falls against 114. 3-5 with 0.5-1.2 measured alike; 8, or 1.5 for the step gain, worse;
     # stiffer CoM or root gains no better beyond the runs' noise. The generated walks of
     # bench_balance.py --generated did not change (2 of 26 without a fall against 1; 1,112
     # falls against 1,103).

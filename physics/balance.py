@@ -730,13 +730,13 @@ class MotionReference:
     def _plant_feet(self) -> None:
         """Planted feet rolled flat about their lowest point (the foot lock's offsets applied
         with it), their toes turned flat, then moved onto the floor."""
-        turn = flatten_rotations(self.sole_up, self._planted, self.repair)
+        turn = flatten_rotations(self.sole_up, self._planted, self.fps, self.repair)
         arm = self.foot_pos - self.sole_point
         roll = Rotation.from_rotvec(turn.reshape(-1, 3)).apply(arm.reshape(-1, 3))
         self._move_feet(self.foot_lock + roll.reshape(arm.shape) - arm, turn)
         if self._toes:
             # A flat foot box with its toes bent down still stands on the toes.
-            turn = flatten_rotations(self.toe_up, self._planted, self.repair)
+            turn = flatten_rotations(self.toe_up, self._planted, self.fps, self.repair)
             self._move_feet(np.zeros_like(turn), turn, toes=True)
         # Only now are the soles' heights known.
         down = np.zeros_like(self.foot_pos)

@@ -15,11 +15,11 @@ controller therefore follows a repaired reference and the metrics report the dif
   (``floor_lift``; a push-off toe dipping deeper is not a reason to lift the body);
 * which foot the reference stands on (``planted_feet``: near the floor and slow) decides which
   contacts the balance QP may lean on;
-* a planted foot stands flat on the floor: one whose sole is tilted a few degrees is rolled flat
-  about its lowest point, then moved vertically until that point touches the floor, by inverse
-  kinematics on the leg, the correction fading in before each stance and out after it
-  (``flatten_rotations``, ``plant_offsets``; balance mode on a whole Motion, not on a live
-  stream);
+* a planted foot stands flat on the floor: each stance is rolled, about the foot's lowest point,
+  by the one rotation that flattens its mid-stance soles, then moved vertically until that
+  point touches the floor, by inverse kinematics on the leg, the corrections fading in before
+  each stance and out after it (``flatten_rotations``, ``plant_offsets``; balance mode on a
+  whole Motion, not on a live stream);
 * a foot that touches keeps its contact where it landed: the balance QP holds every contact point
   of a standing foot still (physics/balance.py), whatever the reference's foot does;
 * optionally (``RepairConfig.foot_lock``) the reference itself stops sliding: while it plants a
@@ -81,26 +81,22 @@ class RepairConfig:
     plant_feet: bool = True
     plant_limit: float = 0.03
     plant_fade_s: float = 0.1
-    # With plant_feet, a planted foot whose sole is tilted less than flat_full_deg from the floor
-    # is first rolled flat onto it about its lowest point (foot box and toes), less and less up to
-    # flat_max_deg. Why: posed on this body, the right foot of recorded Bandai walks stands on
-    # its toe box in mid-stance, its sole tilted about 3 degrees and its heel 0.2-0.7 cm up
-    # (median over such frames), so its only support is 18-21 cm ahead of the ankle. A heel
-    # strike or a push-off tilts the sole more and is left alone.
-    flat_full_deg: float = 5.0
-    flat_max_deg: float = 10.0
+    # With plant_feet, each stance of a foot is first rolled flat about the foot's lowest point
+    # (foot box and toes) by one rotation: the mean of what would flatten its frames whose sole
+    # is tilted less than flat_max_deg (mid-stance; a heel strike or a push-off tilts more).
+    # Why: posed on this body, the right foot of recorded Bandai walks stands on its toe box in
+    # mid-stance, its sole tilted about 3 degrees and its heel 0.2-0.7 cm up (median over such
+    # frames), so its only support is 18-21 cm ahead of the ankle.
+    flat_max_deg: float = 6.0
 
     def __post_init__(self):
         for name in ("lift_gain", "lift_speed", "lift_max", "min_clearance", "clear_speed",
                      "plant_height", "plant_speed", "early_landing_s", "early_landing_height",
                      "floor_window_s", "lock_limit", "lock_iterations", "lock_damping",
-                     "plant_limit", "plant_fade_s", "flat_full_deg", "flat_max_deg"):
+                     "plant_limit", "plant_fade_s", "flat_max_deg"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"RepairConfig.{name} must be a non-negative number, got {v}")
-        if self.flat_max_deg < self.flat_full_deg:
-            raise ValueError(f"RepairConfig.flat_max_deg ({self.flat_max_deg}) must be at least "
-                             f"flat_full_deg ({self.flat_full_deg})")
 
 
 def swing_lift(sole_vel: np.ndarray, clearance: np.ndarray, config: RepairConfig,
@@ -181,38 +177,22 @@ def plant_offsets(clearance: np.ndarray, planted: np.ndarray, fps: float,
     if c.ndim != 2 or pl.shape != c.shape:
         raise ValueError(f"clearance and planted must have the same shape (T, F), got {c.shape} "
                          f"and {pl.shape}")
-    if not fps > 0:
-        raise ValueError(f"fps must be positive, got {fps}")
-    T, F = c.shape
     lim = config.plant_limit
-    n = max(1, int(round(config.plant_fade_s * fps)))
-    out = np.zeros((T, F))
-    ramp = 1.0 - np.arange(1, n + 1) / (n + 1)
-    for f in range(F):
-        o = np.where(pl[:, f], np.clip(-c[:, f], -lim, lim), 0.0)
-        faded = o.copy()
-        for t in np.flatnonzero(pl[:, f]):
-            # Edges of each stance: carry its value into the swing on either side, fading.
-            if t + 1 < T and not pl[t + 1, f]:
-                k = slice(t + 1, min(T, t + 1 + n))
-                seg = ramp[: k.stop - k.start] * o[t]
-                faded[k] = np.where(pl[k, f], faded[k], _nearest(faded[k], seg))
-            if t > 0 and not pl[t - 1, f]:
-                k = slice(max(0, t - n), t)
-                seg = (ramp[: k.stop - k.start] * o[t])[::-1]
-                faded[k] = np.where(pl[k, f], faded[k], _nearest(faded[k], seg))
-        out[:, f] = faded
-    return out
+    values = np.where(pl, np.clip(-c, -lim, lim), 0.0)
+    return fade_around_stances(values[..., None], pl, fps, config.plant_fade_s)[..., 0]
 
 
-def flatten_rotations(sole_up: np.ndarray, planted: np.ndarray, config: RepairConfig
-                      ) -> np.ndarray:
+def flatten_rotations(sole_up: np.ndarray, planted: np.ndarray, fps: float,
+                      config: RepairConfig) -> np.ndarray:
     """(T, F, 3) world rotation vectors that turn each planted foot's sole flat on the floor.
 
     sole_up: (T, F, 3) unit normal of each foot's sole (the foot box's bottom face, pointing
-    up), in world coordinates with z up; planted: (T, F) bool. A sole tilted by less than
-    ``config.flat_full_deg`` is turned fully onto the floor, one tilted by more than
-    ``config.flat_max_deg`` not at all, in between by a linearly decreasing share.
+    up), in world coordinates with z up; planted: (T, F) bool. One rotation per stance (a run of
+    planted frames): the mean of the rotations that would turn its flat frames' soles, those
+    tilted by less than ``config.flat_max_deg``, flat; so a constant tilt of the recorded foot
+    against this body's is taken out and the roll from heel to toe keeps its shape. A stance
+    without a flat frame is left alone. Faded in and out around each stance over
+    ``config.plant_fade_s``.
     """
     n = np.asarray(sole_up, dtype=float)
     pl = np.asarray(planted, dtype=bool)
@@ -221,17 +201,46 @@ def flatten_rotations(sole_up: np.ndarray, planted: np.ndarray, config: RepairCo
                          f"{pl.shape}")
     axis = np.cross(n, [0.0, 0.0, 1.0])
     sin = np.linalg.norm(axis, axis=-1)
-    tilt = np.degrees(np.arctan2(sin, n[..., 2]))
-    full, most = config.flat_full_deg, config.flat_max_deg
-    share = np.clip((most - tilt) / max(most - full, 1e-9), 0.0, 1.0) * pl
-    angle = np.radians(tilt) * share
-    return axis * (angle / np.maximum(sin, 1e-12))[..., None]
+    tilt = np.arctan2(sin, n[..., 2])
+    turn = axis * (tilt / np.maximum(sin, 1e-12))[..., None]
+    flat = pl & (np.degrees(tilt) < config.flat_max_deg)
+    out = np.zeros_like(turn)
+    for f in range(n.shape[1]):
+        for a, b in _runs(pl[:, f]):
+            k = flat[a:b, f]
+            if k.any():
+                out[a:b, f] = turn[a:b, f][k].mean(axis=0)
+    return fade_around_stances(out, pl, fps, config.plant_fade_s)
 
 
-def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Elementwise the one of ``a``, ``b`` with the larger magnitude (two fades that overlap in a
-    short swing: the stronger one)."""
-    return np.where(np.abs(b) > np.abs(a), b, a)
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of True in a (T,) bool array."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(int), 0]))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+def fade_around_stances(values: np.ndarray, planted: np.ndarray, fps: float,
+                        fade_s: float) -> np.ndarray:
+    """(T, F, k) ``values`` (zero off the planted frames) carried from each stance's first and
+    last frame into the swing on either side, fading linearly to zero over ``fade_s``; where the
+    fades of two stances overlap (a short swing) the larger one holds."""
+    v = np.asarray(values, dtype=float)
+    pl = np.asarray(planted, dtype=bool)
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    T, F = pl.shape
+    n = max(1, int(round(fade_s * fps)))
+    ramp = (1.0 - np.arange(1, n + 1) / (n + 1))[:, None]
+    out = v.copy()
+    for f in range(F):
+        for a, b in _runs(pl[:, f]):
+            for k, edge in ((slice(b, min(T, b + n)), b - 1), (slice(max(0, a - n), a), a)):
+                m = k.stop - k.start
+                seg = ramp[:m] * v[edge, f] if k.start >= b else (ramp[:m] * v[edge, f])[::-1]
+                cur = out[k, f]
+                stronger = np.linalg.norm(seg, axis=-1) > np.linalg.norm(cur, axis=-1)
+                out[k, f] = np.where((stronger & ~pl[k, f])[:, None], seg, cur)
+    return out
 
 
 def foot_lock_offsets(sole_vel: np.ndarray, planted: np.ndarray, fps: float, limit: float,

@@ -328,21 +328,39 @@ def test_plant_offsets_put_planted_soles_on_the_floor_and_fade_around_each_stanc
         plant_offsets(clearance, planted[:5], fps, cfg)
 
 
-def test_flatten_rotations_turn_slightly_tilted_planted_soles_flat_and_leave_steep_ones():
-    cfg = RepairConfig(flat_full_deg=5.0, flat_max_deg=10.0)
+def test_flatten_rotations_take_one_tilt_out_of_each_stance_and_fade_it():
+    from scipy.spatial.transform import Rotation
+
+    cfg = RepairConfig(flat_max_deg=6.0, plant_fade_s=0.2)
+    fps, T = 10.0, 14
 
     def sole(deg):          # a sole pitched by ``deg`` about the world y axis
         a = np.radians(deg)
         return [np.sin(a), 0.0, np.cos(a)]
 
-    up = np.array([[sole(3.0), sole(7.5)], [sole(20.0), sole(3.0)]])
-    planted = np.array([[True, True], [True, False]])
-    rot = flatten_rotations(up, planted, cfg)
-    from scipy.spatial.transform import Rotation
-    turned = Rotation.from_rotvec(rot[0, 0]).apply(up[0, 0])
-    np.testing.assert_allclose(turned, [0, 0, 1], atol=1e-12)      # 3 deg: fully flat
-    assert np.degrees(np.linalg.norm(rot[0, 1])) == pytest.approx(3.75)   # halfway share
-    assert not np.any(rot[1])        # a heel strike's 20 deg, and a swinging foot: untouched
+    # Foot 0: a stance (frames 3-8) that lands on its heel (20 deg), stands tilted 3 deg and
+    # pushes off (12 deg); foot 1 never stands flat (a stance tilted 8 deg throughout).
+    tilts = np.zeros((T, 2))
+    tilts[:, 0] = [30, 30, 30, 20, 3, 3, 3, 3, 12, 30, 30, 30, 30, 30]
+    tilts[:, 1] = 8.0
+    up = np.array([[sole(a) for a in row] for row in tilts])
+    planted = np.zeros((T, 2), bool)
+    planted[3:9, 0] = True
+    planted[:, 1] = True
+    rot = flatten_rotations(up, planted, fps, cfg)
+    # The stance's one rotation flattens its mid-stance: the 3 deg frames turn exactly flat,
+    # the heel strike and the push-off turn by the same 3 deg (their roll keeps its shape).
+    for t in range(3, 9):
+        np.testing.assert_allclose(rot[t, 0], [0, -np.radians(3.0), 0], atol=1e-12)
+    flat = Rotation.from_rotvec(rot[5, 0]).apply(up[5, 0])
+    np.testing.assert_allclose(flat, [0, 0, 1], atol=1e-12)
+    # Faded in before the landing and out after the push-off, over 0.2 s (two frames).
+    np.testing.assert_allclose(rot[[1, 2, 9, 10], 0, 1], np.radians(-3.0) * np.array(
+        [1 / 3, 2 / 3, 2 / 3, 1 / 3]), atol=1e-12)
+    assert not np.any(rot[[0, 11, 12, 13], 0])
+    assert not np.any(rot[:, 1])           # no frame of that stance is flat enough to judge by
+    with pytest.raises(ValueError, match="planted"):
+        flatten_rotations(up, planted[:5], fps, cfg)
 
 
 def test_lock_feet_turns_a_foot_by_its_rotation(humanoid_xml):
@@ -387,7 +405,8 @@ def test_planted_reference_feet_stand_flat_on_the_floor(humanoid_xml):
         return np.degrees(np.arccos(np.clip(ref.sole_up[..., 2], -1, 1)))[stance]
 
     assert np.median(tilt(plain)) > 2.5
-    assert np.median(tilt(fixed)) < 0.2
+    # One rotation per stance: the synthetic foot's own roll during the stance remains.
+    assert np.median(tilt(fixed)) < min(1.0, 0.25 * np.median(tilt(plain)))
     assert np.median(np.abs(fixed.foot_clearance[stance])) < 0.001
     # Only the legs and toes moved, the root only by the floor repair's lift.
     toes = np.flatnonzero(np.isin(model.body_parentid[model.dof_bodyid], feet))
@@ -422,7 +441,7 @@ def test_repair_config_refuses_negative_values():
     with pytest.raises(ValueError, match="plant_limit"):
         RepairConfig(plant_limit=float("nan"))
     with pytest.raises(ValueError, match="flat_max_deg"):
-        RepairConfig(flat_full_deg=8.0, flat_max_deg=4.0)
+        RepairConfig(flat_max_deg=-1.0)
 
 
 def test_balance_config_refuses_bad_values():

@@ -302,36 +302,43 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
     """
     q = np.array(qpos, dtype=float)
     d = mujoco.MjData(model) if data is None else data
-    jac = np.zeros((6, model.nv))
-    dq = np.zeros(model.nv)
+    F = len(feet)
+    # Each foot's dofs as a column mask: the feet's sets are disjoint, so one batched damped
+    # least-squares step serves all feet of a frame (the per-foot loop was the repair's cost).
+    mask = np.zeros((F, 1, model.nv))
+    for f, cols in enumerate(leg_dofs):
+        mask[f, 0, cols] = 1.0
+    moved = np.any(offsets != 0.0, axis=-1)
+    turned = (np.any(rotations != 0.0, axis=-1) if rotations is not None
+              else np.zeros_like(moved))
+    jac = np.zeros((F, 6, model.nv))
+    err = np.zeros((F, 6))
     rerr = np.zeros(3)
     turn = np.zeros(4)
-    lam = config.lock_damping
-    for t in range(len(q)):
-        active = [f for f in range(len(feet)) if np.any(offsets[t, f] != 0.0)
-                  or (rotations is not None and np.any(rotations[t, f] != 0.0))]
-        if not active:
-            continue
+    damping = config.lock_damping * np.eye(6)
+    for t in np.flatnonzero(np.any(moved | turned, axis=1)):
+        active = np.flatnonzero(moved[t] | turned[t])
         d.qpos[:] = q[t]
         mujoco.mj_kinematics(model, d)
         mujoco.mj_comPos(model, d)      # the Jacobians need cdof
-        goals = []
-        for f in active:
-            quat = d.xquat[feet[f]].copy()
-            if rotations is not None and np.any(rotations[t, f] != 0.0):
+        pos = d.xpos[[feet[f] for f in active]] + offsets[t, active]
+        quat = d.xquat[[feet[f] for f in active]]        # a copy (fancy indexing)
+        for j, f in enumerate(active):
+            if turned[t, f]:
                 angle = float(np.linalg.norm(rotations[t, f]))
                 mujoco.mju_axisAngle2Quat(turn, rotations[t, f] / angle, angle)
-                mujoco.mju_mulQuat(quat, turn, d.xquat[feet[f]])
-            goals.append((d.xpos[feet[f]] + offsets[t, f], quat))
+                mujoco.mju_mulQuat(quat[j], turn, d.xquat[feet[f]].copy())
+        J, E, M = jac[:len(active)], err[:len(active)], mask[active]
         for _ in range(int(config.lock_iterations)):
-            dq[:] = 0.0
-            for f, (pos, quat) in zip(active, goals):
-                b, cols = feet[f], leg_dofs[f]
-                mujoco.mj_jacBody(model, d, jac[:3], jac[3:], b)
-                mujoco.mju_subQuat(rerr, quat, d.xquat[b])
-                err = np.concatenate([pos - d.xpos[b], d.xmat[b].reshape(3, 3) @ rerr])
-                J = jac[:, cols]
-                dq[cols] = J.T @ np.linalg.solve(J @ J.T + lam * np.eye(6), err)
+            for j, f in enumerate(active):
+                b = feet[f]
+                mujoco.mj_jacBody(model, d, J[j, :3], J[j, 3:], b)
+                mujoco.mju_subQuat(rerr, quat[j], d.xquat[b])
+                E[j, :3] = pos[j] - d.xpos[b]
+                E[j, 3:] = d.xmat[b].reshape(3, 3) @ rerr
+            Jm = J * M
+            x = np.linalg.solve(Jm @ Jm.transpose(0, 2, 1) + damping, E[..., None])
+            dq = np.einsum("kin,ki->n", Jm, x[..., 0])
             mujoco.mj_integratePos(model, q[t], dq, 1.0)
             d.qpos[:] = q[t]
             mujoco.mj_kinematics(model, d)

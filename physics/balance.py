@@ -693,6 +693,9 @@ class MotionReference:
         self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
                            for b, gs in zip(self.feet, self._foot_geoms)]
         self._toes = toe_bodies(model, self.feet)
+        # A sole's normal is a box's own z axis; feet of other shapes are planted, not turned.
+        boxes = self._sole_geom + [t[2] for t in self._toes]
+        self._flatten = all(model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes)
         self._floor_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
         self.qpos = qpos.copy()
         self._kinematics()
@@ -731,10 +734,12 @@ class MotionReference:
         """Planted feet rolled flat about their lowest point (the foot lock's offsets applied
         with it), their toes turned flat, then moved onto the floor."""
         turn = flatten_rotations(self.sole_up, self._planted, self.fps, self.repair)
+        if not self._flatten:
+            turn[:] = 0.0
         arm = self.foot_pos - self.sole_point
         roll = Rotation.from_rotvec(turn.reshape(-1, 3)).apply(arm.reshape(-1, 3))
         self._move_feet(self.foot_lock + roll.reshape(arm.shape) - arm, turn)
-        if self._toes:
+        if self._toes and self._flatten:
             # A flat foot box with its toes bent down still stands on the toes.
             turn = flatten_rotations(self.toe_up, self._planted, self.fps, self.repair)
             self._move_feet(np.zeros_like(turn), turn, toes=True)

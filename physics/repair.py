@@ -19,7 +19,8 @@ controller therefore follows a repaired reference and the metrics report the dif
   by the one rotation that flattens its mid-stance soles, then moved vertically until that
   point touches the floor, by inverse kinematics on the leg, the corrections fading in before
   each stance and out after it (``flatten_rotations``, ``plant_offsets``; balance mode on a
-  whole Motion, not on a live stream);
+  whole Motion, not on a live stream; only box feet are turned, as only a box has a sole
+  face);
 * a foot that touches keeps its contact where it landed: the balance QP holds every contact point
   of a standing foot still (physics/balance.py), whatever the reference's foot does;
 * optionally (``RepairConfig.foot_lock``) the reference itself stops sliding: while it plants a

@@ -416,6 +416,18 @@ def test_planted_reference_feet_stand_flat_on_the_floor(humanoid_xml):
     np.testing.assert_allclose(fixed.qpos[:, 3:7], bent[:, 3:7])
 
 
+def test_feet_that_are_not_boxes_are_planted_but_not_turned(humanoid_xml):
+    import copy
+
+    model, feet, qpos, fps = walk_on(humanoid_xml, 1.0)
+    round_feet = copy.copy(model)
+    soles = [g for g in range(model.ngeom) if model.geom_bodyid[g] in feet]
+    round_feet.geom_type[soles] = mujoco.mjtGeom.mjGEOM_SPHERE   # no face to lay flat
+    planted = MotionReference(round_feet, qpos, fps, feet)
+    never_turned = MotionReference(round_feet, qpos, fps, feet, RepairConfig(flat_max_deg=0.0))
+    np.testing.assert_array_equal(planted.qpos, never_turned.qpos)
+
+
 def test_foot_lock_on_a_motion_reference_slows_its_planted_soles(humanoid_xml):
     from physics.frames import motion_to_qpos
 

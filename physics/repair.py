@@ -227,6 +227,9 @@ def fade_around_stances(values: np.ndarray, planted: np.ndarray, fps: float,
     fades of two stances overlap (a short swing) the larger one holds."""
     v = np.asarray(values, dtype=float)
     pl = np.asarray(planted, dtype=bool)
+    if pl.ndim != 2 or v.ndim != 3 or v.shape[:2] != pl.shape:
+        raise ValueError(f"values must be (T, F, k) and planted (T, F), got {v.shape} and "
+                         f"{pl.shape}")
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
     T, F = pl.shape

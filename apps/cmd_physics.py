@@ -74,6 +74,9 @@ def register(subparsers) -> None:
                    help="pd and assist modes: the least clearance a fast swing foot of the target "
                         "keeps under its lowest point (default: TrackerConfig's, 0.032; 0: track "
                         "the reference's feet as they are)")
+    t.add_argument("--no-plant-feet", action="store_true",
+                   help="with --balance: follow the reference's planted feet as they are, not "
+                        "put flat on the floor (RepairConfig.plant_feet)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = t.add_argument_group("live generator (--generate, same descriptor flags as generate)")
     g.add_argument("--generate", action="store_true", help="track a live walknet Generator")
@@ -163,7 +166,10 @@ def _concat(motions):
 
 
 def run_track(args) -> int:
+    from dataclasses import asdict
+
     from apps.cli import UserError
+    from physics.repair import RepairConfig
     from physics.tracking import Tracker, TrackerConfig
 
     if args.seconds is not None and not args.seconds > 0:
@@ -176,10 +182,13 @@ def run_track(args) -> int:
         raise UserError("nothing to write: give --json and/or --out")
     if args.assist and args.balance:
         raise UserError("give --assist or --balance, not both")
+    if args.no_plant_feet and not args.balance:
+        raise UserError("--no-plant-feet is a balance-mode repair: give --balance")
     config = TrackerConfig(mode="balance" if args.balance else "assist" if args.assist else "pd",
                            feedforward=not args.no_feedforward, gain_scale=args.gain_scale,
                            swing_clearance=TrackerConfig.swing_clearance
-                           if args.swing_clearance is None else args.swing_clearance)
+                           if args.swing_clearance is None else args.swing_clearance,
+                           repair=RepairConfig(plant_feet=False) if args.no_plant_feet else None)
     source, reference, skeleton, shape = _reference(args)
     model = _model(args, skeleton, shape)
     t0 = time.perf_counter()
@@ -193,6 +202,8 @@ def run_track(args) -> int:
                        total_wall_s=total_wall)
     if args.balance:
         doc["balance_solver"] = tracker.controller.stats.to_dict()
+        applied = tracker.controller.applied_repair
+        doc["repair"] = None if applied is None else asdict(applied)
     if args.generate:
         doc["generator"] = reference.generator.config.to_dict()
     if args.json is not None:

@@ -931,6 +931,14 @@ class BalanceTracking:
         self._sub = 0
         self._frame_t = 0.0
 
+    @property
+    def applied_repair(self) -> RepairConfig | None:
+        """The reference repair actually in use (a live stream turns the foot lock and the
+        planting off), None before the first frame."""
+        if self._stream is not None:
+            return self._stream.repair
+        return self.repair if self._reference is not None else None
+
     def _motion_reference(self):
         """The whole reference Motion, placed as the tracker places it (None for a stream)."""
         from physics.frames import motion_to_qpos

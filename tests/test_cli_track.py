@@ -61,6 +61,15 @@ def test_the_swing_clearance_repair_can_be_turned_off(take, tmp_path, capsys):
     assert doc["swing_clearance_m"] == 0.0 and doc["swing_lifted_fraction"] == 0.0
 
 
+def test_balance_reports_the_repair_it_applied_and_planting_can_be_turned_off(take, tmp_path,
+                                                                            capsys):
+    doc = run_json([str(take), "--balance", "--seconds", "1"], tmp_path, capsys)
+    assert doc["mode"] == "balance" and doc["repair"]["plant_feet"] is True
+    assert doc["balance_solver"]["solves"] > 0
+    doc = run_json([str(take), "--balance", "--seconds", "1", "--no-plant-feet"], tmp_path, capsys)
+    assert doc["repair"]["plant_feet"] is False
+
+
 def test_track_a_live_generator(tmp_path, capsys):
     ckpt = tmp_path / "tiny.safetensors"
     train_tiny(ckpt, epochs=1)
@@ -73,6 +82,11 @@ def test_track_a_live_generator(tmp_path, capsys):
     assert doc["mode"] == "assist" and doc["frames"] == 31
     assert doc["source"].startswith("generator:")
     assert doc["generator"]["foot_lock"] is True
+    # In balance mode a live stream gets no planting repair (it would need the future), and
+    # the report says so.
+    doc = run_json(["--generate", "--seconds", "0.5", "--checkpoint", str(ckpt),
+                    "--model", str(model), "--balance"], tmp_path, capsys)
+    assert doc["repair"]["plant_feet"] is False and doc["repair"]["foot_lock"] is False
 
 
 @pytest.mark.parametrize("args, message", [
@@ -83,6 +97,7 @@ def test_track_a_live_generator(tmp_path, capsys):
     (["WALK", "--json", "x.json", "--seconds", "-1"], "--seconds must be positive"),
     (["WALK", "--json", "x.json", "--model", "nope.xml"], "no MJCF file"),
     (["WALK", "--json", "x.json", "--swing-clearance", "-1"], "swing_clearance must be >= 0"),
+    (["WALK", "--json", "x.json", "--no-plant-feet"], "give --balance"),
 ])
 def test_track_refuses_bad_requests_in_one_line(take, tmp_path, capsys, args, message):
     args = [str(take) if a == "WALK" else str(tmp_path / a) if a.endswith((".json", ".xml", ".bvh"))

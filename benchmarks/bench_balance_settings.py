@@ -5,7 +5,7 @@
 
 Each ``--set`` is one configuration: ``BalanceConfig`` or ``RepairConfig`` fields overridden
 (comma-separated ``name=value``; a switch such as ``plant_feet`` takes 0 or 1); the defaults
-always run first. Every take is tracked whole in the balance
+run first unless ``--skip-defaults``. Every take is tracked whole in the balance
 mode (no QP time limit, as in ``bench_balance.py --table``) from each start frame of
 ``--starts``: the walker's outcome is chaotic, so a single run per take moves by a few walks
 from noise (a start a few frames later, or a rounding-level change, turns one fall into none or
@@ -97,15 +97,19 @@ def main(argv=None) -> int:
                     help="start frames (at 30 fps) each take is tracked from, comma-separated")
     ap.add_argument("--set", dest="settings", action="append", default=[],
                     help="BalanceConfig / RepairConfig overrides, NAME=VALUE[,NAME=VALUE...]; repeatable")
+    ap.add_argument("--skip-defaults", action="store_true",
+                    help="run only the --set configurations (to split a comparison over processes)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
         starts = [int(s) for s in args.starts.split(",")]
-        settings = [{}] + [parse_setting(s) for s in args.settings]
+        settings = ([] if args.skip_defaults else [{}]) + [parse_setting(s) for s in args.settings]
     except ValueError as err:
         ap.error(str(err))
     if any(s < 0 for s in starts):
         ap.error("start frames must be >= 0")
+    if not settings:
+        ap.error("--skip-defaults leaves nothing to run: give --set")
     limit_blas_threads(1)
     motions, models = [], []
     for path in args.takes:

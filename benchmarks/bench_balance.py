@@ -164,11 +164,24 @@ def table_row(result, tracker) -> dict:
     }
 
 
+def push_directions(motion) -> dict[str, np.ndarray]:
+    """Unit floor-plane vectors (MuJoCo frame) "side" and "behind" a walk: the reference's own
+    direction of travel over its first second decides which axis is behind."""
+    from physics.frames import vec_to_mj
+
+    p = motion.world_positions()[:, motion.skeleton.root_index()]
+    fwd = vec_to_mj(p[min(30, len(p) - 1)] - p[0])
+    fwd[2] = 0.0
+    fwd /= max(np.linalg.norm(fwd), 1e-9)
+    return {"side": np.array([-fwd[1], fwd[0], 0.0]), "behind": fwd}
+
+
 def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: float = 0.2,
-           rate: dict | None = None):
+           rate: dict | None = None, config: TrackerConfig | None = None):
     """Track ``motion`` with ``force`` (N, MuJoCo frame) on the root for ``length_s`` from
-    ``start_s``; the tracker afterwards."""
-    tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
+    ``start_s``; the tracker afterwards. ``config``: the TrackerConfig (default
+    ``mode_config(mode, rate, offline=True)``)."""
+    tracker = Tracker(model, motion, config or mode_config(mode, rate, offline=True))
     a, b = int(round(start_s * 30)), int(round((start_s + length_s) * 30))
     for i in range(motion.num_frames - 1):
         tracker.data.xfrc_applied[tracker.root_body, :3] = force if a <= i < b else 0.0
@@ -199,18 +212,10 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
                   f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}",
                   flush=True)
         if push > 0:
-            # MuJoCo's frame: the walk's heading decides which axis is "behind"; use the
-            # reference's own direction of travel over the first second.
-            from physics.frames import vec_to_mj
-
-            p = motion.world_positions()[:, motion.skeleton.root_index()]
-            fwd = vec_to_mj(p[30] - p[0])
-            fwd[2] = 0.0
-            fwd /= max(np.linalg.norm(fwd), 1e-9)
-            side = np.array([-fwd[1], fwd[0], 0.0])
+            directions = push_directions(motion)
             for mode in MODES:
                 out = []
-                for name, d in (("side", side), ("behind", fwd)):
+                for name, d in directions.items():
                     tr = pushed(model, motion, mode, push * d, rate=rate)
                     pushes[mode].append(tr.falls == 0)
                     first = tr.fall_times[0] if tr.fall_times else None

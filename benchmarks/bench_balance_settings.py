@@ -1,7 +1,7 @@
 """Balance-mode settings compared on recorded takes, each tracked from several start frames.
 
-    python benchmarks/bench_balance_settings.py TAKE.bvh.gz ... [--starts 0,7,15]
-        [--set com_horizontal=1,step_limit=0.3] [--set ...]
+    python benchmarks/bench_balance_settings.py TAKE.bvh.gz ... [--starts 0,7,15] [--push 150]
+        [--set com_horizontal=1,step_limit=0.3] [--set ...] [--skip-defaults]
 
 Each ``--set`` is one configuration: ``BalanceConfig`` or ``RepairConfig`` fields overridden
 (comma-separated ``name=value``; a switch such as ``plant_feet`` takes 0 or 1); the defaults
@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_balance import mode_config  # noqa: E402
+from bench_balance import mode_config, push_directions, pushed  # noqa: E402
 
 from physics import metrics  # noqa: E402
 from physics.balance import BalanceConfig, limit_blas_threads  # noqa: E402
@@ -71,8 +71,12 @@ def tracker_config(setting: dict):
     return cfg
 
 
-def run_setting(motions, models, starts, setting: dict, progress: bool = True) -> dict:
+def run_setting(motions, models, starts, setting: dict, progress: bool = True,
+                push: float = 0.0) -> dict:
+    """Every take from every start, and with ``push`` > 0 the same pushed from the side and from
+    behind (``push`` N for 0.2 s at 1 s, as ``bench_balance.py --table`` pushes)."""
     runs = falls = drift = clean = 0
+    pushes = pushes_ok = push_falls = 0
     mpjpe = {s: [] for s in starts}
     jobs = [(m, h, s) for m, h in zip(motions, models) for s in starts]
     for motion, humanoid, start in tqdm(jobs, desc=str(setting or "defaults"), leave=False,
@@ -86,8 +90,16 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True) -
         clean += result.falls == 0
         mpjpe[start].append(metrics.mpjpe_cm(result.physics.world_positions(),
                                              result.placed.world_positions()))
+        if push > 0:
+            for direction in push_directions(clip).values():
+                t = pushed(humanoid, clip, "balance", push * direction,
+                           config=tracker_config(setting))
+                pushes += 1
+                pushes_ok += t.falls == 0
+                push_falls += t.falls
     return {"runs": runs, "clean": clean, "falls": falls, "drift": drift,
-            "mpjpe_median": {s: float(np.median(v)) for s, v in mpjpe.items()}}
+            "mpjpe_median": {s: float(np.median(v)) for s, v in mpjpe.items()},
+            "pushes": pushes, "pushes_survived": pushes_ok, "push_falls": push_falls}
 
 
 def main(argv=None) -> int:
@@ -97,6 +109,9 @@ def main(argv=None) -> int:
                     help="start frames (at 30 fps) each take is tracked from, comma-separated")
     ap.add_argument("--set", dest="settings", action="append", default=[],
                     help="BalanceConfig / RepairConfig overrides, NAME=VALUE[,NAME=VALUE...]; repeatable")
+    ap.add_argument("--push", type=float, default=0.0,
+                    help="also push every run from the side and from behind with this many N "
+                         "for 0.2 s at 1 s (0: no pushes)")
     ap.add_argument("--skip-defaults", action="store_true",
                     help="run only the --set configurations (to split a comparison over processes)")
     ap.add_argument("--no-progress", action="store_true")
@@ -124,11 +139,13 @@ def main(argv=None) -> int:
     print(f"{len(motions)} take(s), start frames {starts}: {len(motions) * len(starts)} runs "
           "per setting, balance mode")
     for setting in settings:
-        r = run_setting(motions, models, starts, setting, not args.no_progress)
+        r = run_setting(motions, models, starts, setting, not args.no_progress, args.push)
         medians = ", ".join(f"{v:.1f}" for v in r["mpjpe_median"].values())
+        pushes = (f"; pushes {args.push:g} N survived {r['pushes_survived']}/{r['pushes']} "
+                  f"({r['push_falls']} falls)" if r["pushes"] else "")
         print(f"{str(setting or 'defaults'):48s} {r['clean']:3d}/{r['runs']} runs without a "
-              f"fall, {r['falls']} falls ({r['drift']} path drift), MPJPE medians {medians} cm",
-              flush=True)
+              f"fall, {r['falls']} falls ({r['drift']} path drift), MPJPE medians {medians} cm"
+              + pushes, flush=True)
     return 0
 
 

@@ -692,6 +692,7 @@ class MotionReference:
         self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
         self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
                            for b, gs in zip(self.feet, self._foot_geoms)]
+        self._legs = leg_dofs(model, self.feet)
         self._toes = toe_bodies(model, self.feet)
         # A sole's normal is a box's own z axis; feet of other shapes are planted, not turned.
         boxes = self._sole_geom + [t[2] for t in self._toes]
@@ -725,7 +726,7 @@ class MotionReference:
         if toes:
             bodies, dofs = [t[0] for t in self._toes], [t[1] for t in self._toes]
         else:
-            bodies, dofs = self.feet, leg_dofs(self.model, self.feet)
+            bodies, dofs = self.feet, self._legs
         self.qpos = lock_feet(self.model, self.qpos, bodies, dofs, offsets, self.repair,
                               rotations=rotations)
         self._kinematics()
@@ -733,9 +734,8 @@ class MotionReference:
     def _plant_feet(self) -> None:
         """Planted feet rolled flat about their lowest point (the foot lock's offsets applied
         with it), their toes turned flat, then moved onto the floor."""
-        turn = flatten_rotations(self.sole_up, self._planted, self.fps, self.repair)
-        if not self._flatten:
-            turn[:] = 0.0
+        turn = (flatten_rotations(self.sole_up, self._planted, self.fps, self.repair)
+                if self._flatten else np.zeros_like(self.foot_pos))
         arm = self.foot_pos - self.sole_point
         roll = Rotation.from_rotvec(turn.reshape(-1, 3)).apply(arm.reshape(-1, 3))
         self._move_feet(self.foot_lock + roll.reshape(arm.shape) - arm, turn)
@@ -747,7 +747,6 @@ class MotionReference:
         down = np.zeros_like(self.foot_pos)
         down[..., 2] = plant_offsets(self.foot_clearance, self._planted, self.fps, self.repair)
         self._move_feet(down)
-        self.foot_lock += down
 
     def _kinematics(self) -> None:
         """Derivatives, centre of mass and feet of every frame of ``self.qpos``."""

@@ -238,9 +238,10 @@ def fade_around_stances(values: np.ndarray, planted: np.ndarray, fps: float,
     out = v.copy()
     for f in range(F):
         for a, b in _runs(pl[:, f]):
-            for k, edge in ((slice(b, min(T, b + n)), b - 1), (slice(max(0, a - n), a), a)):
-                m = k.stop - k.start
-                seg = ramp[:m] * v[edge, f] if k.start >= b else (ramp[:m] * v[edge, f])[::-1]
+            after = slice(b, min(T, b + n))            # fading away from the last frame
+            before = slice(max(0, a - n), a)           # and towards the first
+            for k, seg in ((after, ramp[:after.stop - after.start] * v[b - 1, f]),
+                           (before, ramp[:a - before.start][::-1] * v[a, f])):
                 cur = out[k, f]
                 stronger = np.linalg.norm(seg, axis=-1) > np.linalg.norm(cur, axis=-1)
                 out[k, f] = np.where((stronger & ~pl[k, f])[:, None], seg, cur)
@@ -269,26 +270,16 @@ def foot_lock_offsets(sole_vel: np.ndarray, planted: np.ndarray, fps: float, lim
     T, F, _ = p.shape
     off = np.zeros_like(p)
     for f in range(F):
-        t = 0
-        while t < T:
-            if not pl[t, f]:
-                t += 1
-                continue
-            end = t
-            while end + 1 < T and pl[end + 1, f]:
-                end += 1
+        runs = _runs(pl[:, f])
+        for (a, b), nxt in zip(runs, [r[0] for r in runs[1:]] + [T]):
             # Slide since landing: the frames' mean velocities between consecutive frames.
-            step = 0.5 * (p[t:end, f] + p[t + 1:end + 1, f]) / fps
-            off[t + 1:end + 1, f] = -np.cumsum(step, axis=0)
+            step = 0.5 * (p[a:b - 1, f] + p[a + 1:b, f]) / fps
+            off[a + 1:b, f] = -np.cumsum(step, axis=0)
             # Fade out over the swing that follows, reaching zero where the next stance begins.
-            nxt = end + 1
-            while nxt < T and not pl[nxt, f]:
-                nxt += 1
-            n = nxt - end
+            n = nxt - (b - 1)
             if n > 1:
                 ramp = 1.0 - np.arange(1, n) / n
-                off[end + 1:nxt, f] = ramp[:, None] * off[end, f]
-            t = nxt
+                off[b:nxt, f] = ramp[:, None] * off[b - 1, f]
         off[:, f, up] = 0.0
     norm = np.linalg.norm(off, axis=-1, keepdims=True)
     return np.where(norm > limit, off * (limit / np.maximum(norm, 1e-12)), off)
@@ -307,6 +298,7 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
     q = np.array(qpos, dtype=float)
     d = mujoco.MjData(model) if data is None else data
     F = len(feet)
+    body_ids = np.asarray(feet, dtype=int)
     # Each foot's dofs as a column mask: the feet's sets are disjoint, so one batched damped
     # least-squares step serves all feet of a frame (the per-foot loop was the repair's cost).
     mask = np.zeros((F, 1, model.nv))
@@ -325,13 +317,14 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
         d.qpos[:] = q[t]
         mujoco.mj_kinematics(model, d)
         mujoco.mj_comPos(model, d)      # the Jacobians need cdof
-        pos = d.xpos[[feet[f] for f in active]] + offsets[t, active]
-        quat = d.xquat[[feet[f] for f in active]]        # a copy (fancy indexing)
+        bodies = body_ids[active]
+        pos = d.xpos[bodies] + offsets[t, active]
+        quat = d.xquat[bodies]                            # a copy (fancy indexing)
         for j, f in enumerate(active):
             if turned[t, f]:
                 angle = float(np.linalg.norm(rotations[t, f]))
                 mujoco.mju_axisAngle2Quat(turn, rotations[t, f] / angle, angle)
-                mujoco.mju_mulQuat(quat[j], turn, d.xquat[feet[f]].copy())
+                mujoco.mju_mulQuat(quat[j], turn, d.xquat[feet[f]])
         J, E, M = jac[:len(active)], err[:len(active)], mask[active]
         for _ in range(int(config.lock_iterations)):
             for j, f in enumerate(active):

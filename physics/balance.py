@@ -48,10 +48,12 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from physics.centroidal import CopShiftConfig, cop_shift, lipm_cop, support_halfspaces
 from physics.qp import CondensedQP, QPResult
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_bodies, foot_lock_offsets,
                             flatten_rotations, leg_dofs, lock_feet, plant_offsets, planted_feet,
-                            subtree_geoms, swing_lift, toe_bodies)
+                            sole_boxes, sole_face_corners, subtree_geoms, swing_lift,
+                            toe_bodies)
 
 log = logging.getLogger(__name__)
 
@@ -689,6 +691,7 @@ class MotionReference:
             raise ValueError("reference qpos contain NaN or infinite values")
         self.model, self.fps, self.feet = model, float(fps), list(feet)
         self.repair = repair = repair or RepairConfig()
+        self.cop_config = CopShiftConfig()
         self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
         self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
                            for b, gs in zip(self.feet, self._foot_geoms)]
@@ -698,6 +701,7 @@ class MotionReference:
         boxes = self._sole_geom + [t[2] for t in self._toes]
         self._flatten = all(model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes)
         self._floor_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
+        self._boxes = np.array([g for gs in self._foot_geoms for g in sole_boxes(model, gs)], int)
         self.qpos = qpos.copy()
         self._kinematics()
         # Repair: raise the body where the reference's feet dip below the floor (the physics
@@ -716,18 +720,37 @@ class MotionReference:
             self._plant_feet()
         elif np.any(self.foot_lock != 0):
             self._move_feet(self.foot_lock)
+        # Repair: the pelvis moved in the floor plane so that the centre of pressure the centre
+        # of mass needs lies under the feet (physics/centroidal.py), the feet kept in place.
+        self.com_shift = np.zeros((len(self.qpos), 2))
+        if repair.com_shift:
+            wanted = cop_shift(lipm_cop(self.com, self.com_acc), self.com[:, 2],
+                               self.supports(self.cop_config.touch_height), fps, self.cop_config)
+            # The legs that hold the feet carry part of the mass: the pelvis moves further.
+            shift = wanted @ np.linalg.inv(self._com_per_pelvis()).T
+            # Sub-millimetre moves (the solver's tolerance) are not worth a frame's IK.
+            self.com_shift = np.where(np.abs(shift) < 1e-4, 0.0, shift)
+            self.qpos[:, :2] += self.com_shift
+            back = np.zeros_like(self.foot_pos)
+            back[..., :2] = -self.com_shift[:, None, :]
+            # A centimetre's translation: two damped least-squares steps hold the feet to a
+            # fraction of a millimetre (four cost the repair a fifth more).
+            self._move_feet(back, iterations=2)
 
     def _move_feet(self, offsets: np.ndarray, rotations: np.ndarray | None = None,
-                   toes: bool = False) -> None:
+                   toes: bool = False, iterations: int | None = None) -> None:
         """Feet (or their toes) moved by (T, F, 3) offsets and turned by world rotation vectors,
-        by inverse kinematics (:func:`lock_feet`); the kinematics recomputed."""
+        by inverse kinematics (:func:`lock_feet`, ``iterations`` steps instead of the repair's
+        ``lock_iterations``); the kinematics recomputed."""
         if not (np.any(offsets != 0) or (rotations is not None and np.any(rotations != 0))):
             return
         if toes:
             bodies, dofs = [t[0] for t in self._toes], [t[1] for t in self._toes]
         else:
             bodies, dofs = self.feet, self._legs
-        self.qpos = lock_feet(self.model, self.qpos, bodies, dofs, offsets, self.repair,
+        repair = (self.repair if iterations is None
+                  else dataclasses.replace(self.repair, lock_iterations=iterations))
+        self.qpos = lock_feet(self.model, self.qpos, bodies, dofs, offsets, repair,
                               rotations=rotations)
         self._kinematics()
 
@@ -747,6 +770,35 @@ class MotionReference:
         down = np.zeros_like(self.foot_pos)
         down[..., 2] = plant_offsets(self.foot_clearance, self._planted, self.fps, self.repair)
         self._move_feet(down)
+
+    def _com_per_pelvis(self, step: float = 0.01) -> np.ndarray:
+        """(2, 2) floor-plane shift of the centre of mass per metre of pelvis shift with the
+        feet held in place, probed by inverse kinematics on the middle frame."""
+        t = len(self.qpos) // 2
+        q = np.repeat(self.qpos[t:t + 1], 3, axis=0)
+        q[1, 0] += step
+        q[2, 1] += step
+        back = np.zeros((3, len(self.feet), 3))
+        back[1, :, 0] = back[2, :, 1] = -step
+        q = lock_feet(self.model, q, self.feet, self._legs, back, self.repair)
+        d = mujoco.MjData(self.model)
+        root = int(self.model.jnt_bodyid[0])
+        com = []
+        for qi in q:
+            d.qpos[:] = qi
+            mujoco.mj_kinematics(self.model, d)
+            mujoco.mj_comPos(self.model, d)
+            com.append(d.subtree_com[root][:2].copy())
+        return np.stack([com[1] - com[0], com[2] - com[0]], axis=1) / step
+
+    def supports(self, touch_height: float) -> list:
+        """Per frame, the half-planes of the floor polygon under the sole-face corners that are
+        within ``touch_height`` of the floor (None where fewer than three touch)."""
+        out = []
+        for corners in self.sole_corners:
+            pts = corners[corners[:, 2] < touch_height, :2]
+            out.append(support_halfspaces(pts, self.cop_config.margin))
+        return out
 
     def _kinematics(self) -> None:
         """Derivatives, centre of mass and feet of every frame of ``self.qpos``."""
@@ -773,6 +825,8 @@ class MotionReference:
         self.sole_up = np.zeros((T, F, 3))
         self.sole_point = np.zeros((T, F, 3))
         self.toe_up = np.zeros((T, F, 3))
+        box_pos = np.zeros((T, len(self._boxes), 3))
+        box_mat = np.zeros((T, len(self._boxes), 9))
         jac = np.zeros((6, nv))
         root = int(model.jnt_bodyid[0])
         for t in range(T):
@@ -780,6 +834,7 @@ class MotionReference:
             mujoco.mj_kinematics(model, d)
             mujoco.mj_comPos(model, d)
             self.com[t] = d.subtree_com[root]
+            box_pos[t], box_mat[t] = d.geom_xpos[self._boxes], d.geom_xmat[self._boxes]
             for f, b in enumerate(self.feet):
                 self.foot_pos[t, f] = d.xpos[b]
                 # The sole's normal: the foot box's own z axis (physics/bodyplan.py builds it
@@ -796,6 +851,9 @@ class MotionReference:
                 self.sole_point[t, f] = point
                 mujoco.mj_jac(model, d, jac[:3], None, point, model.geom_bodyid[g])
                 self.sole_vel[t, f] = jac[:3] @ self.qvel[t]
+        # (T, 4 B, 3) corners of every sole face (the support polygon's candidates).
+        self.sole_corners = sole_face_corners(box_pos, box_mat, model.geom_size[self._boxes]
+                                              ).reshape(T, -1, 3)
         dt = 1.0 / fps
         self.com_vel = np.gradient(self.com, dt, axis=0)
         self.com_acc = np.gradient(self.com_vel, dt, axis=0)
@@ -871,12 +929,14 @@ class StreamReference:
         # The foot lock needs a stance's landing frame, which a short window may not hold; the
         # planting repair fades in before a landing the stream has not shown yet, and re-solving
         # its inverse kinematics over the window every frame cost 7 ms a frame (the balance
-        # tracker's real-time factor on the default checkpoint's walk fell from 6.0 to 2.5).
+        # tracker's real-time factor on the default checkpoint's walk fell from 6.0 to 2.5);
+        # the centre-of-mass re-planning needs the accelerations ahead of the newest frame.
         repair = repair or RepairConfig()
         if repair.foot_lock:
             log.info("foot_lock is not applied to a live stream (no landing frame to lock to)")
-        if repair.foot_lock or repair.plant_feet:
-            repair = dataclasses.replace(repair, foot_lock=False, plant_feet=False)
+        if repair.foot_lock or repair.plant_feet or repair.com_shift:
+            repair = dataclasses.replace(repair, foot_lock=False, plant_feet=False,
+                                         com_shift=False)
         self.model, self.fps, self.feet, self.repair = model, float(fps), feet, repair
         self.window = int(window)
         self._frames: list[np.ndarray] = []
@@ -953,6 +1013,19 @@ class BalanceTracking:
     def reset(self) -> None:
         self.controller.reset()
         self._sub = 0
+
+    def start_state(self, time_s: float, qpos: np.ndarray, qvel: np.ndarray):
+        """(qpos, qvel) to start or reset the simulation in at ``time_s``: the repaired
+        reference's state for a whole Motion (its velocity only if the tracker's is a motion's,
+        not zero after a jump), the tracker's own for a live stream."""
+        if self._reference is None and self._stream is None:
+            t0 = time.perf_counter()
+            self._reference = self._motion_reference()
+            self.tracker.wall_s += time.perf_counter() - t0     # the repair counts as tracking
+        if self._reference is None:
+            return qpos, qvel
+        state = self._reference.at(time_s)
+        return state.qpos.copy(), state.qvel.copy() if np.any(qvel) else np.zeros_like(qvel)
 
     def frame(self, q_from: np.ndarray, q_to: np.ndarray, v_ref: np.ndarray) -> None:
         tr = self.tracker

@@ -21,6 +21,10 @@ controller therefore follows a repaired reference and the metrics report the dif
   each stance and out after it (``flatten_rotations``, ``plant_offsets``; balance mode on a
   whole Motion, not on a live stream; only box feet are turned, as only a box has a sole
   face);
+* the centre of mass of a whole Motion is re-planned so that the centre of pressure it needs
+  (linear inverted pendulum) lies under the sole corners that touch the floor: the pelvis moves
+  by a few millimetres to 2 cm in the floor plane, the feet stay where they were by leg IK
+  (``RepairConfig.com_shift``, physics/centroidal.py; balance mode, not on a live stream);
 * a foot that touches keeps its contact where it landed: the balance QP holds every contact point
   of a standing foot still (physics/balance.py), whatever the reference's foot does;
 * optionally (``RepairConfig.foot_lock``) the reference itself stops sliding: while it plants a
@@ -89,6 +93,10 @@ class RepairConfig:
     # mid-stance, its sole tilted about 3 degrees and its heel 0.2-0.7 cm up (median over such
     # frames), so its only support is 18-21 cm ahead of the ankle.
     flat_max_deg: float = 6.0
+    # Centre of mass re-planned so the centre of pressure it needs lies inside the feet that
+    # touch (physics/centroidal.py): the pelvis shifted in the floor plane, the feet kept where
+    # they were by leg IK. Balance mode on a whole Motion only (it looks ahead).
+    com_shift: bool = True
 
     def __post_init__(self):
         for name in ("lift_gain", "lift_speed", "lift_max", "min_clearance", "clear_speed",
@@ -298,7 +306,6 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
     q = np.array(qpos, dtype=float)
     d = mujoco.MjData(model) if data is None else data
     F = len(feet)
-    body_ids = np.asarray(feet, dtype=int)
     # Each foot's dofs as a column mask: the feet's sets are disjoint, so one batched damped
     # least-squares step serves all feet of a frame (the per-foot loop was the repair's cost).
     mask = np.zeros((F, 1, model.nv))
@@ -307,39 +314,47 @@ def lock_feet(model, qpos: np.ndarray, feet: list[int], leg_dofs: list[np.ndarra
     moved = np.any(offsets != 0.0, axis=-1)
     turned = (np.any(rotations != 0.0, axis=-1) if rotations is not None
               else np.zeros_like(moved))
-    jac = np.zeros((F, 6, model.nv))
-    err = np.zeros((F, 6))
+    # (frame, foot) pairs to solve; all frames take each damped least-squares step together, so
+    # the small linear solves go to LAPACK in one batch instead of one call per frame.
+    ft, ff = np.nonzero(moved | turned)
+    frames = np.unique(ft)
+    if len(ft) == 0:
+        return q
+    n = len(ft)
+    pos = np.empty((n, 3))
+    quat = np.empty((n, 4))
+    J = np.zeros((n, 6, model.nv))
+    E = np.empty((n, 6))
     rerr = np.zeros(3)
     turn = np.zeros(4)
     damping = config.lock_damping * np.eye(6)
-    for t in np.flatnonzero(np.any(moved | turned, axis=1)):
-        active = np.flatnonzero(moved[t] | turned[t])
-        d.qpos[:] = q[t]
-        mujoco.mj_kinematics(model, d)
-        mujoco.mj_comPos(model, d)      # the Jacobians need cdof
-        bodies = body_ids[active]
-        pos = d.xpos[bodies] + offsets[t, active]
-        quat = d.xquat[bodies]                            # a copy (fancy indexing)
-        for j, f in enumerate(active):
-            if turned[t, f]:
-                angle = float(np.linalg.norm(rotations[t, f]))
-                mujoco.mju_axisAngle2Quat(turn, rotations[t, f] / angle, angle)
-                mujoco.mju_mulQuat(quat[j], turn, d.xquat[feet[f]])
-        J, E, M = jac[:len(active)], err[:len(active)], mask[active]
-        for _ in range(int(config.lock_iterations)):
-            for j, f in enumerate(active):
-                b = feet[f]
-                mujoco.mj_jacBody(model, d, J[j, :3], J[j, 3:], b)
-                mujoco.mju_subQuat(rerr, quat[j], d.xquat[b])
-                E[j, :3] = pos[j] - d.xpos[b]
-                E[j, 3:] = d.xmat[b].reshape(3, 3) @ rerr
-            Jm = J * M
-            x = np.linalg.solve(Jm @ Jm.transpose(0, 2, 1) + damping, E[..., None])
-            dq = np.einsum("kin,ki->n", Jm, x[..., 0])
-            mujoco.mj_integratePos(model, q[t], dq, 1.0)
+    M = mask[ff]
+    first = np.searchsorted(ft, frames)          # each frame's first pair
+    last = np.r_[first[1:], n]
+    for it in range(int(config.lock_iterations)):
+        for t, a, b in zip(frames, first, last):
             d.qpos[:] = q[t]
             mujoco.mj_kinematics(model, d)
-            mujoco.mj_comPos(model, d)
+            mujoco.mj_comPos(model, d)      # the Jacobians need cdof
+            for i in range(a, b):
+                body = feet[ff[i]]
+                if it == 0:                 # the targets, from the frame as given
+                    pos[i] = d.xpos[body] + offsets[t, ff[i]]
+                    quat[i] = d.xquat[body]
+                    if turned[t, ff[i]]:
+                        r = rotations[t, ff[i]]
+                        angle = float(np.linalg.norm(r))
+                        mujoco.mju_axisAngle2Quat(turn, r / angle, angle)
+                        mujoco.mju_mulQuat(quat[i], turn, d.xquat[body])
+                mujoco.mj_jacBody(model, d, J[i, :3], J[i, 3:], body)
+                mujoco.mju_subQuat(rerr, quat[i], d.xquat[body])
+                E[i, :3] = pos[i] - d.xpos[body]
+                E[i, 3:] = d.xmat[body].reshape(3, 3) @ rerr
+        Jm = J * M
+        x = np.linalg.solve(Jm @ Jm.transpose(0, 2, 1) + damping, E[..., None])[..., 0]
+        step = np.einsum("kin,ki->kn", Jm, x)
+        for t, a, b in zip(frames, first, last):
+            mujoco.mj_integratePos(model, q[t], step[a:b].sum(axis=0), 1.0)
     return q
 
 
@@ -385,6 +400,24 @@ def subtree_geoms(model: mujoco.MjModel, body: int) -> list[int]:
         if b == body:
             out.append(g)
     return out
+
+
+# The four corners of a box's sole face: a foot box's own z axis is its sole's normal.
+_SOLE_SIGNS = np.array([[sx, sy, -1.0] for sx in (-1.0, 1.0) for sy in (-1.0, 1.0)])
+
+
+def sole_face_corners(pos: np.ndarray, mat: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(..., B, 4, 3) world corners of the sole faces of B boxes at world positions
+    ``pos`` (..., B, 3) with orientations ``mat`` (..., B, 9, MuJoCo's row-major geom_xmat)
+    and half-sizes ``size`` (B, 3)."""
+    local = _SOLE_SIGNS[None] * np.asarray(size)[:, None, :]                 # (B, 4, 3)
+    R = np.asarray(mat).reshape(*np.shape(mat)[:-1], 3, 3)
+    return np.asarray(pos)[..., None, :] + np.einsum("...bij,bkj->...bki", R, local)
+
+
+def sole_boxes(model: mujoco.MjModel, geoms: list[int]) -> list[int]:
+    """The box geoms among ``geoms`` (a foot's), whose sole faces can lie flat on a floor."""
+    return [g for g in geoms if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
 
 
 def clearance(model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int],

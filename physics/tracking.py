@@ -242,7 +242,9 @@ class Controller(Protocol):
     and bias forces describe its current state), with the target interpolated to the substep's
     end, and writes ``data.ctrl``,
     ``data.qfrc_applied`` or ``data.xfrc_applied``; ``reset()`` clears state after a fall. An
-    optional ``record(data)`` runs after every substep.
+    optional ``record(data)`` runs after every substep, and an optional
+    ``start_state(time_s, qpos, qvel) -> (qpos, qvel)`` chooses the state the simulation starts
+    in and is reset onto after a fall (a mode that follows a repaired reference starts on it).
     """
 
     name: str
@@ -517,7 +519,7 @@ class Tracker:
             v0 = self._velocity(q0, self._target_qpos(self._pending, 1))
         except EndOfReference:
             pass
-        self._reset_to(q0, v0)
+        self._reset_to(*self._start_state(0.0, q0, v0))
 
     # ---- public -----------------------------------------------------------------------------
 
@@ -615,7 +617,8 @@ class Tracker:
             self.fall_reasons.append(kind)
             log.info("fall %d at %.2f s (%s): reset onto the reference", self.falls, self.time,
                      reason)
-            self._reset_to(q_to, v_ref if self._continuous(v_ref) else np.zeros_like(v_ref))
+            v = v_ref if self._continuous(v_ref) else np.zeros_like(v_ref)
+            self._reset_to(*self._start_state(self.time, q_to, v))
             self.controller.reset()
         self.wall_s += time.perf_counter() - t0
 
@@ -738,6 +741,14 @@ class Tracker:
             mujoco.mj_kinematics(self.model, d)
             lows.append(self._lowest_sole(d))
         return -float(np.median(lows))
+
+    def _start_state(self, time_s: float, qpos: np.ndarray, qvel: np.ndarray):
+        """The state to (re)start the simulation in at ``time_s``: the reference's pose, or the
+        controller's own version of it where the controller follows a repaired reference (the
+        balance mode's feet planted flat on the floor: started off it, a foot left a centimetre
+        up or down lands with an impact)."""
+        start = getattr(self.controller, "start_state", None)
+        return (qpos, qvel) if start is None else start(time_s, qpos, qvel)
 
     def _reset_to(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         d = self.data

@@ -475,8 +475,10 @@ def test_motion_reference_interpolates_and_finds_the_feet(humanoid_xml):
     qpos = motion_to_qpos(hum.layout, walk.rotations, walk.translations)
     feet = foot_bodies(hum.model, hum.layout.sole_geoms)
     assert len(feet) == 2
-    ref = MotionReference(hum.model, qpos, walk.fps, feet, RepairConfig(plant_feet=False))
-    # Without the planting repair the only change to the frames is the floor repair's lift.
+    ref = MotionReference(hum.model, qpos, walk.fps, feet,
+                          RepairConfig(plant_feet=False, com_shift=False))
+    # Without the planting and centre-of-mass repairs the only change to the frames is the floor
+    # repair's lift.
     np.testing.assert_allclose(ref.qpos[:, 2] - qpos[:, 2], ref.floor_lift, atol=1e-12)
     np.testing.assert_allclose(np.delete(ref.qpos, 2, axis=1), np.delete(qpos, 2, axis=1))
     np.testing.assert_allclose(ref.at(1 / walk.fps).qpos, ref.qpos[1], atol=1e-9)
@@ -505,8 +507,11 @@ def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):
         stream.push(i / walk.fps, qpos[i], qpos[i + 1])
     state = stream.at(4.5 / walk.fps)
     assert state.time_to_plant is None
-    assert not stream.repair.plant_feet      # it looks ahead of the stream: off for a live one
-    full = MotionReference(hum.model, qpos, walk.fps, feet).at(4.5 / walk.fps)
+    # They look ahead of the stream: off for a live one.
+    assert not stream.repair.plant_feet
+    assert not StreamReference(hum.model, walk.fps, feet, RepairConfig(com_shift=True)).repair.com_shift
+    full = MotionReference(hum.model, qpos, walk.fps, feet,
+                           RepairConfig(com_shift=False)).at(4.5 / walk.fps)
     # The floor and planting repairs see different windows: the root's height and the legs may
     # differ a little, nothing else.
     model = hum.model
@@ -557,6 +562,27 @@ def test_balance_is_a_tracker_mode_that_applies_joint_torques_only(humanoid_xml)
     assert np.all(tracker.model.actuator_gainprm[tracker.servos, 0] == 0.0)
 
 
+def test_balance_starts_and_resets_on_the_repaired_reference(humanoid_xml):
+    # Started on the frames as given, a foot the repair plants a centimetre lower (or flatter)
+    # would land with an impact in the first substeps.
+    walk = make_walk(seconds=1.0)
+    tracker = Tracker(humanoid_xml, walk, TrackerConfig(mode="balance"))
+    ref = tracker.controller._reference
+    d, nv = tracker.data, tracker.model.nv
+    np.testing.assert_allclose(d.qpos, ref.at(0.0).qpos)
+    np.testing.assert_allclose(d.qvel, ref.at(0.0).qvel)
+    assert np.abs(d.qpos - tracker._q_ref).max() > 1e-4     # the repair did move the legs
+    # A reset after a fall lands on the repaired state of that instant, at rest after a jump.
+    q, v = tracker._start_state(0.5, tracker._q_ref, np.ones(nv))
+    np.testing.assert_allclose(q, ref.at(0.5).qpos)
+    np.testing.assert_allclose(v, ref.at(0.5).qvel)
+    _, v = tracker._start_state(0.5, tracker._q_ref, np.zeros(nv))
+    assert not v.any()
+    # The joint-space modes start on the reference as given.
+    pd = Tracker(humanoid_xml, walk, TrackerConfig(mode="pd"))
+    np.testing.assert_allclose(pd.data.qpos, pd._q_ref)
+
+
 def test_the_plan_hold_on_hinges_equals_the_configuration_manifold_formula(humanoid_xml):
     tracker, _ = _track(humanoid_xml, make_walk(seconds=1.0), "balance", 5)
     ctrl, d = tracker.controller.controller, tracker.data
@@ -595,7 +621,10 @@ def test_solver_failures_fall_back_to_pd_with_a_warning_and_are_counted(humanoid
         tracker, _ = _track(humanoid_xml, _standing(1.0), "balance", 10,
                             config=BalanceConfig(solve_timeout_s=0.0))
     st = tracker.controller.stats
-    assert st.failures == st.solves > 0 and st.timeouts == st.failures
+    # Every solve with contacts to solve for (without, there is no program: the body is in the
+    # air, here hopping on the PD fallback) failed, and on a time-out.
+    with_contacts = sum(n > 0 for n in st.contacts)
+    assert st.failures == with_contacts > 0 and st.timeouts == st.failures
     assert "PD step instead" in caplog.text
     assert np.all(np.isfinite(tracker.data.qpos))
 
@@ -641,3 +670,30 @@ def test_recorded_walk_balance_outlasts_pd(shared_data):
     assert root_wrench == 0.0
     first = lambda t: t.fall_times[0] if t.fall_times else np.inf  # noqa: E731
     assert first(bal) > first(pd)
+
+
+def test_com_shift_moves_the_pelvis_until_the_feet_can_give_the_centre_of_pressure(humanoid_xml):
+    from physics.centroidal import CopShiftConfig, lipm_cop, outside
+
+    model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
+    plain = MotionReference(model, qpos, fps, feet, RepairConfig(com_shift=False))
+    shifted = MotionReference(model, qpos, fps, feet)           # on by default
+
+    def beyond(ref):
+        """Mean distance (m) of the needed centre of pressure outside the touching soles."""
+        sup = ref.supports(ref.cop_config.touch_height)
+        cop = lipm_cop(ref.com, ref.com_acc)
+        return np.nanmean([outside(p, s) for p, s in zip(cop, sup)])
+
+    # The synthetic walk is not a dynamic one: its centre of pressure strays far off its feet.
+    assert beyond(plain) > 0.05
+    assert beyond(shifted) < 0.2 * beyond(plain)
+    assert np.all(plain.com_shift == 0)
+    assert 0 < np.abs(shifted.com_shift).max() <= CopShiftConfig().max_shift
+    # The pelvis moved by the shift, in the floor plane only; the planted feet stayed put.
+    np.testing.assert_allclose(shifted.qpos[:, :2] - plain.qpos[:, :2], shifted.com_shift,
+                               atol=1e-12)
+    np.testing.assert_allclose(shifted.qpos[:, 2:7], plain.qpos[:, 2:7], atol=1e-12)
+    moved = np.linalg.norm(shifted.foot_pos - plain.foot_pos, axis=-1)[plain._planted]
+    # A straight stance leg reaches less; two IK steps hold feet to millimetres, not microns.
+    assert np.median(moved) < 0.005 and moved.max() < 0.02

@@ -1,0 +1,163 @@
+"""Centre-of-mass re-planning: a reference whose centre of pressure its feet can give.
+
+A recorded walk posed on this body asks, at some instants, for a centre-of-mass acceleration
+that only a centre of pressure outside the planted feet could produce (the model's masses are
+de Leva's, not the actor's; finite differences of 30 fps capture are rough). In the linear
+inverted pendulum (Kajita et al. 2003) the centre of pressure the reference's centre of mass c
+needs is
+
+    p = c_xy - (c_z / g) c''_xy
+
+so a small horizontal shift d(t) of the centre of mass moves it by d - (c_z / g) d''. This module
+finds the least shift (smooth, and small in position) that brings p inside the support polygon
+of the feet that touch the floor in each frame (a dynamics filter in the sense of Yamane &
+Nakamura 2003, on the centroidal model only): one sparse quadratic program over the whole
+reference, soft constraints so it is always feasible. :class:`physics.balance.MotionReference`
+applies the shift to the pelvis and keeps the feet where they were by leg inverse kinematics.
+
+Angular momentum is left out: the balance QP damps it rather than tracking it, and the
+reference's own rate of angular momentum, differentiated twice from capture, is the roughest
+signal it has.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import ConvexHull, QhullError
+
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class CopShiftConfig:
+    """Weights of the re-planning QP (squared terms) and the support's margin.
+
+    w_shift: per m^2 of shift per frame; w_acc: per (m/s^2)^2 of the shift's acceleration;
+    w_slack: per m^2 that the centre of pressure stays outside the support (soft constraint);
+    margin: the centre of pressure is kept this far (m) inside the support polygon's edges, where
+    the polygon is wide enough; touch_height: a sole corner this close to the floor (m) supports.
+    """
+
+    w_shift: float = 1.0
+    w_acc: float = 1e-4
+    w_slack: float = 1e4
+    margin: float = 0.01
+    touch_height: float = 0.015
+    max_shift: float = 0.1
+
+    def __post_init__(self):
+        for name in ("w_shift", "w_acc", "w_slack", "margin", "touch_height", "max_shift"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"CopShiftConfig.{name} must be a non-negative number, got {v}")
+
+
+def lipm_cop(com: np.ndarray, com_acc: np.ndarray, g: float = GRAVITY) -> np.ndarray:
+    """(T, 2) centre of pressure a linear inverted pendulum needs: com, com_acc (T, 3), z up."""
+    return com[:, :2] - (com[:, 2:3] / g) * com_acc[:, :2]
+
+
+def support_halfspaces(points: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The convex hull of (n, 2) floor points as half-planes A p <= b ((k, 2), (k,)), shrunk by
+    ``margin`` but never below half its own width; None for fewer than three points or a
+    degenerate hull (a single edge of a box on the floor)."""
+    if len(points) < 3:
+        return None
+    try:
+        hull = ConvexHull(points)
+    except QhullError:
+        return None
+    A, b = hull.equations[:, :2], -hull.equations[:, 2]
+    # Half the hull's smallest width (over its edge normals) bounds the shrink.
+    width = min(np.max(points @ a) - np.min(points @ a) for a in A)
+    return A, b - min(margin, 0.5 * width)
+
+
+def outside(cop: np.ndarray, support) -> float:
+    """How far (m) a (2,) point lies outside half-planes (A, b); 0 inside, nan without support."""
+    if support is None:
+        return float("nan")
+    A, b = support
+    return max(0.0, float(np.max(A @ cop - b)))
+
+
+def gradient_matrix(T: int, fps: float) -> sp.csr_matrix:
+    """(T, T) matrix of ``np.gradient`` at rate ``fps``: central differences inside, one-sided
+    at the ends (the reference's velocities and accelerations are taken this way)."""
+    G = sp.lil_matrix((T, T))
+    for t in range(1, T - 1):
+        G[t, t - 1], G[t, t + 1] = -0.5, 0.5
+    G[0, 0], G[0, 1] = -1.0, 1.0
+    G[T - 1, T - 2], G[T - 1, T - 1] = -1.0, 1.0
+    return (G * fps).tocsr()
+
+
+def cop_shift(cop: np.ndarray, height: np.ndarray, supports: list, fps: float,
+              config: CopShiftConfig = CopShiftConfig()) -> np.ndarray:
+    """(T, 2) horizontal centre-of-mass shift d that moves each frame's centre of pressure
+    ``cop`` (T, 2) by d - (height / g) d'' into its ``supports`` (T entries of half-planes or
+    None: no constraint that frame); ``height`` (T,) the centre of mass's height (m).
+
+    Minimises w_shift |d|^2 + w_acc |d''|^2 + w_slack |s|^2 subject to
+    A_t (cop_t + d_t - k_t d''_t) <= b_t + s_t, |d| <= max_shift, with casadi's OSQP."""
+    T = len(cop)
+    if T < 3 or not any(s is not None for s in supports):
+        return np.zeros((T, 2))
+    G = gradient_matrix(T, fps)
+    D = (G @ G).tocsr()      # exactly how the reference's com_acc is taken
+    I = sp.identity(T, format="csr")
+    k = np.asarray(height, float) / GRAVITY
+    # Centre of pressure's change per axis: (I - diag(k) D) d.
+    P = (I - sp.diags(k) @ D).tocsr()
+    rows, rhs, slack_of = [], [], []
+    for t, s in enumerate(supports):
+        if s is None:
+            continue
+        A, b = s
+        for a, bb in zip(A, b):
+            rows.append((t, a))
+            rhs.append(bb - a @ cop[t])
+            slack_of.append(t)
+    m = len(rows)
+    # Variables: d_x (T), d_y (T), slack (T).
+    n = 3 * T
+    Px, Py = P[[t for t, _ in rows]], P[[t for t, _ in rows]]
+    ax = sp.diags([a[0] for _, a in rows]) @ Px
+    ay = sp.diags([a[1] for _, a in rows]) @ Py
+    S = sp.csr_matrix((-np.ones(m), (np.arange(m), slack_of)), shape=(m, T))
+    A_ineq = sp.hstack([ax, ay, S], format="csc")
+    A_box = sp.identity(n, format="csc")
+    A_all = sp.vstack([A_ineq, A_box], format="csc")
+    lb = np.concatenate([np.full(m, -np.inf), np.full(2 * T, -config.max_shift), np.zeros(T)])
+    ub = np.concatenate([np.asarray(rhs), np.full(2 * T, config.max_shift), np.full(T, np.inf)])
+    DtD = (D.T @ D).tocsc()
+    H_d = 2 * (config.w_shift * sp.identity(T) + config.w_acc * DtD)
+    H = sp.block_diag([H_d, H_d, 2 * config.w_slack * sp.identity(T)], format="csc")
+    solver = ca.conic("cop_shift", "osqp", {"h": ca.Sparsity(*_sparsity(H)),
+                                             "a": ca.Sparsity(*_sparsity(A_all))},
+                      {"osqp": {"eps_abs": 1e-4, "eps_rel": 1e-4,
+                                "verbose": False, "polish": True}, "error_on_fail": False})
+    sol = solver(h=_dm(H), g=np.zeros(n), a=_dm(A_all), lba=lb, uba=ub)
+    x = np.asarray(sol["x"]).ravel()
+    if not np.all(np.isfinite(x)):
+        raise FloatingPointError("centre-of-mass re-planning returned non-finite values")
+    # OSQP meets the bounds to its tolerance only.
+    return np.clip(np.stack([x[:T], x[T:2 * T]], axis=1), -config.max_shift, config.max_shift)
+
+
+def _sparsity(M: sp.csc_matrix):
+    M = sp.csc_matrix(M)
+    M.sort_indices()
+    return M.shape[0], M.shape[1], M.indptr.tolist(), M.indices.tolist()
+
+
+def _dm(M: sp.csc_matrix) -> ca.DM:
+    """A casadi DM of a scipy sparse matrix, built from its pattern and values (casadi's own
+    conversion of a scipy matrix is ten times slower)."""
+    M = sp.csc_matrix(M)
+    M.sort_indices()
+    return ca.DM(ca.Sparsity(*_sparsity(M)), M.data)

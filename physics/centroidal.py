@@ -21,6 +21,7 @@ signal it has.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 
@@ -30,6 +31,7 @@ import scipy.sparse as sp
 from scipy.spatial import ConvexHull, QhullError
 
 GRAVITY = 9.81
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -44,7 +46,7 @@ class CopShiftConfig:
 
     w_shift: float = 1.0
     w_acc: float = 1e-4
-    w_slack: float = 1e4
+    w_slack: float = 100.0
     margin: float = 0.01
     touch_height: float = 0.015
     max_shift: float = 0.1
@@ -103,8 +105,11 @@ def cop_shift(cop: np.ndarray, height: np.ndarray, supports: list, fps: float,
     None: no constraint that frame); ``height`` (T,) the centre of mass's height (m).
 
     Minimises w_shift |d|^2 + w_acc |d''|^2 + w_slack |s|^2 subject to
-    A_t (cop_t + d_t - k_t d''_t) <= b_t + s_t, |d| <= max_shift, with casadi's OSQP."""
+    A_t (cop_t + d_t - k_t d''_t) <= b_t + s_t, |d| <= max_shift, with casadi's OSQP; should
+    the solver fail, the shift is zero and a warning is logged."""
     T = len(cop)
+    if not (np.all(np.isfinite(cop)) and np.all(np.isfinite(height))):
+        raise ValueError("cop_shift needs finite centres of pressure and heights")
     if T < 3 or not any(s is not None for s in supports):
         return np.zeros((T, 2))
     G = gradient_matrix(T, fps)
@@ -113,51 +118,46 @@ def cop_shift(cop: np.ndarray, height: np.ndarray, supports: list, fps: float,
     k = np.asarray(height, float) / GRAVITY
     # Centre of pressure's change per axis: (I - diag(k) D) d.
     P = (I - sp.diags(k) @ D).tocsr()
-    rows, rhs, slack_of = [], [], []
+    frames, normals, rhs = [], [], []
     for t, s in enumerate(supports):
-        if s is None:
-            continue
-        A, b = s
-        for a, bb in zip(A, b):
-            rows.append((t, a))
-            rhs.append(bb - a @ cop[t])
-            slack_of.append(t)
-    m = len(rows)
-    # Variables: d_x (T), d_y (T), slack (T).
+        if s is not None:
+            A, b = s
+            frames += [t] * len(b)
+            normals.append(A)
+            rhs.append(b - A @ cop[t])
+    normals, rhs = np.concatenate(normals), np.concatenate(rhs)
+    m = len(frames)
+    # Variables: d_x (T), d_y (T), one slack per frame (T).
     n = 3 * T
-    Px, Py = P[[t for t, _ in rows]], P[[t for t, _ in rows]]
-    ax = sp.diags([a[0] for _, a in rows]) @ Px
-    ay = sp.diags([a[1] for _, a in rows]) @ Py
-    S = sp.csr_matrix((-np.ones(m), (np.arange(m), slack_of)), shape=(m, T))
-    A_ineq = sp.hstack([ax, ay, S], format="csc")
-    A_box = sp.identity(n, format="csc")
-    A_all = sp.vstack([A_ineq, A_box], format="csc")
+    Pr = P[frames]
+    S = sp.csr_matrix((-np.ones(m), (np.arange(m), frames)), shape=(m, T))
+    A_ineq = sp.hstack([sp.diags(normals[:, 0]) @ Pr, sp.diags(normals[:, 1]) @ Pr, S])
+    A_all = sp.vstack([A_ineq, sp.identity(n)], format="csc")
     lb = np.concatenate([np.full(m, -np.inf), np.full(2 * T, -config.max_shift), np.zeros(T)])
-    ub = np.concatenate([np.asarray(rhs), np.full(2 * T, config.max_shift), np.full(T, np.inf)])
-    DtD = (D.T @ D).tocsc()
-    H_d = 2 * (config.w_shift * sp.identity(T) + config.w_acc * DtD)
+    ub = np.concatenate([rhs, np.full(2 * T, config.max_shift), np.full(T, np.inf)])
+    H_d = 2 * (config.w_shift * sp.identity(T) + config.w_acc * (D.T @ D))
     H = sp.block_diag([H_d, H_d, 2 * config.w_slack * sp.identity(T)], format="csc")
-    solver = ca.conic("cop_shift", "osqp", {"h": ca.Sparsity(*_sparsity(H)),
-                                             "a": ca.Sparsity(*_sparsity(A_all))},
-                      {"osqp": {"eps_abs": 1e-4, "eps_rel": 1e-4,
+    solver = ca.conic("cop_shift", "osqp", {"h": _sparsity(H), "a": _sparsity(A_all)},
+                      {"osqp": {"eps_abs": 1e-4, "eps_rel": 1e-4, "max_iter": 20000,
                                 "verbose": False, "polish": True}, "error_on_fail": False})
     sol = solver(h=_dm(H), g=np.zeros(n), a=_dm(A_all), lba=lb, uba=ub)
     x = np.asarray(sol["x"]).ravel()
-    if not np.all(np.isfinite(x)):
-        raise FloatingPointError("centre-of-mass re-planning returned non-finite values")
+    status = solver.stats().get("return_status", "?")
+    if status not in ("solved", "solved inaccurate") or not np.all(np.isfinite(x)):
+        log.warning("centre-of-mass re-planning failed (OSQP: %s); the reference keeps its "
+                    "centre of mass", status)
+        return np.zeros((T, 2))
     # OSQP meets the bounds to its tolerance only.
     return np.clip(np.stack([x[:T], x[T:2 * T]], axis=1), -config.max_shift, config.max_shift)
 
 
-def _sparsity(M: sp.csc_matrix):
-    M = sp.csc_matrix(M)
-    M.sort_indices()
-    return M.shape[0], M.shape[1], M.indptr.tolist(), M.indices.tolist()
+def _sparsity(M: sp.csc_matrix) -> ca.Sparsity:
+    """The casadi pattern of a scipy CSC matrix with sorted indices."""
+    return ca.Sparsity(M.shape[0], M.shape[1], M.indptr.tolist(), M.indices.tolist())
 
 
 def _dm(M: sp.csc_matrix) -> ca.DM:
-    """A casadi DM of a scipy sparse matrix, built from its pattern and values (casadi's own
+    """A casadi DM of a scipy CSC matrix, built from its pattern and values (casadi's own
     conversion of a scipy matrix is ten times slower)."""
-    M = sp.csc_matrix(M)
     M.sort_indices()
-    return ca.DM(ca.Sparsity(*_sparsity(M)), M.data)
+    return ca.DM(_sparsity(M), M.data)

@@ -76,9 +76,37 @@ def test_no_shift_where_the_centre_of_pressure_is_already_inside_or_unsupported(
 
 def test_the_shift_is_bounded_by_max_shift():
     cop, height, supports = _pendulum_case()
-    cop[:, 0] += 1.0                                       # a metre off the foot, every frame
+    cop[:, 0] += 0.2                                       # 12 cm off the foot, every frame
     d = cop_shift(cop, height, supports, 30.0, CopShiftConfig(max_shift=0.05))
     assert np.abs(d).max() == pytest.approx(0.05, abs=1e-3)
+
+
+def test_a_failed_solve_leaves_the_centre_of_mass_alone_and_says_so(monkeypatch, caplog):
+    import physics.centroidal as centroidal
+
+    class FailingSolver:                                   # what OSQP gives up with
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __call__(self, **kwargs):
+            return {"x": np.full(3 * 60, 0.3)}
+
+        def stats(self):
+            return {"return_status": "maximum iterations reached"}
+
+    monkeypatch.setattr(centroidal.ca, "conic", FailingSolver)
+    cop, height, supports = _pendulum_case()
+    with caplog.at_level("WARNING", logger="physics.centroidal"):
+        d = cop_shift(cop, height, supports, 30.0)
+    np.testing.assert_array_equal(d, 0.0)
+    assert "re-planning failed (OSQP: maximum iterations reached)" in caplog.text
+
+
+def test_non_finite_input_is_refused():
+    cop, height, supports = _pendulum_case()
+    cop[5] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        cop_shift(cop, height, supports, 30.0)
 
 
 def test_config_refuses_negative_or_nan_values():

@@ -338,6 +338,11 @@ def cross_rows(r: np.ndarray, B: np.ndarray) -> np.ndarray:
     return np.stack([ry * bz - rz * by, rz * bx - rx * bz, rx * by - ry * bx], axis=1)
 
 
+def wrap_angle(x: np.ndarray) -> np.ndarray:
+    """Angles (any shape, rad) moved by whole turns into [-pi, pi)."""
+    return (np.asarray(x) + np.pi) % (2 * np.pi) - np.pi
+
+
 def pd_acceleration(qerr: np.ndarray, verr: np.ndarray, a_ref: np.ndarray, kp, kd) -> np.ndarray:
     """Desired acceleration ``a_ref + kp qerr + kd verr`` (all (n,), gains scalar or (n,))."""
     return a_ref + kp * qerr + kd * verr
@@ -413,6 +418,12 @@ class BalanceController:
         # (qpos[7:] against qvel[6:]) and the per-substep hold needs no manifold arithmetic.
         self._flat_joints = bool(np.all(np.isin(model.jnt_type[1:], (mujoco.mjtJoint.mjJNT_HINGE,
                                                                      mujoco.mjtJoint.mjJNT_SLIDE))))
+        # Hinges, whose angle errors are taken the short way round: a reference unwrapped over
+        # a take (physics.frames.motion_to_qpos) reaches 2 pi and more where a generated walk's
+        # joint turns over, and the simulated joint, held in its range, never follows it there.
+        hinges = model.jnt_type == mujoco.mjtJoint.mjJNT_HINGE
+        self._hinge_dofs = model.jnt_dofadr[hinges]
+        self._hinge_qpos = model.jnt_qposadr[hinges]
         self._jac = np.zeros((6, self.nv))
         self._jacdot = np.zeros((6, self.nv))
         kp = np.full(self.nv, cfg.joint_kp)
@@ -566,7 +577,9 @@ class BalanceController:
             self.last_lam = res.lam
         else:
             self._fallback = True
-            self._fallback_target = (ref.qpos.copy(), ref.qvel.copy())
+            target, hq = ref.qpos.copy(), self._hinge_qpos
+            target[hq] = data.qpos[hq] + wrap_angle(target[hq] - data.qpos[hq])
+            self._fallback_target = (target, ref.qvel.copy())
         return res.ok
 
     def _record(self, res: QPResult, seconds: float, data: mujoco.MjData) -> None:
@@ -590,6 +603,7 @@ class BalanceController:
         cfg = self.config
         qerr = np.zeros(self.nv)
         mujoco.mj_differentiatePos(self.model, qerr, 1.0, data.qpos, ref.qpos)
+        qerr[self._hinge_dofs] = wrap_angle(qerr[self._hinge_dofs])
         a_des = pd_acceleration(qerr, ref.qvel - data.qvel, ref.qacc, self._kp, self._kd)
         w = self._sqrt_w ** 2
         for f in range(len(self.feet)):
@@ -1025,7 +1039,14 @@ class BalanceTracking:
         if self._reference is None:
             return qpos, qvel
         state = self._reference.at(time_s)
-        return state.qpos.copy(), state.qvel.copy() if np.any(qvel) else np.zeros_like(qvel)
+        q = state.qpos.copy()
+        # The reference's hinge angles are unwrapped over the take (a joint that spins in a
+        # generated walk reaches 4 pi); started there, a joint far outside its range explodes.
+        hinges = self.controller._hinge_qpos
+        q[hinges] = qpos[hinges] + wrap_angle(q[hinges] - qpos[hinges])
+        # A reference that jumps (a generator's re-seed) has no velocity to start with.
+        moving = np.any(qvel) and self.tracker._continuous(state.qvel)
+        return q, state.qvel.copy() if moving else np.zeros_like(qvel)
 
     def frame(self, q_from: np.ndarray, q_to: np.ndarray, v_ref: np.ndarray) -> None:
         tr = self.tracker

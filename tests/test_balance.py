@@ -8,6 +8,7 @@ recorded-walk comparison with PD-only needs ../shared/data and skips without it.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 
 import mujoco
@@ -569,18 +570,41 @@ def test_balance_starts_and_resets_on_the_repaired_reference(humanoid_xml):
     tracker = Tracker(humanoid_xml, walk, TrackerConfig(mode="balance"))
     ref = tracker.controller._reference
     d, nv = tracker.data, tracker.model.nv
-    np.testing.assert_allclose(d.qpos, ref.at(0.0).qpos)
+    np.testing.assert_allclose(d.qpos, ref.at(0.0).qpos, atol=1e-12)
     np.testing.assert_allclose(d.qvel, ref.at(0.0).qvel)
     assert np.abs(d.qpos - tracker._q_ref).max() > 1e-4     # the repair did move the legs
     # A reset after a fall lands on the repaired state of that instant, at rest after a jump.
     q, v = tracker._start_state(0.5, tracker._q_ref, np.ones(nv))
-    np.testing.assert_allclose(q, ref.at(0.5).qpos)
+    np.testing.assert_allclose(q, ref.at(0.5).qpos, atol=1e-12)
     np.testing.assert_allclose(v, ref.at(0.5).qvel)
     _, v = tracker._start_state(0.5, tracker._q_ref, np.zeros(nv))
     assert not v.any()
+    # Hinge angles the reference unwrapped past a whole turn start on the tracker's branch.
+    ref.qpos[:, 10] += 4 * np.pi
+    ref._kinematics()
+    q, _ = tracker._start_state(0.5, tracker._q_ref, np.ones(nv))
+    np.testing.assert_allclose(q, ref.at(0.5).qpos - np.eye(len(q))[10] * 4 * np.pi, atol=1e-9)
     # The joint-space modes start on the reference as given.
     pd = Tracker(humanoid_xml, walk, TrackerConfig(mode="pd"))
     np.testing.assert_allclose(pd.data.qpos, pd._q_ref)
+
+
+def test_hinge_errors_are_taken_the_short_way_round(humanoid_xml):
+    from physics.balance import wrap_angle
+
+    np.testing.assert_allclose(wrap_angle(np.array([0.5, 2 * np.pi + 0.5, -4 * np.pi - 0.5])),
+                               [0.5, 0.5, -0.5], atol=1e-12)
+    tracker, _ = _track(humanoid_xml, make_walk(seconds=1.0), "balance", 3)
+    ctrl, d = tracker.controller.controller, tracker.data
+    ref = tracker.controller.reference_at(d.time)
+    turned = dataclasses.replace(ref, qpos=ref.qpos.copy())
+    turned.qpos[ctrl._hinge_qpos] += 2 * np.pi          # the same pose, a turn further on
+    targets = []
+    for r in (ref, turned):
+        rows = Rows(tracker.model.nv, 0)
+        ctrl._joint_rows(rows, d, r, np.zeros(len(ctrl.feet), bool))
+        targets.append(rows.diagonal()[1])
+    np.testing.assert_allclose(targets[1], targets[0], atol=1e-9)
 
 
 def test_the_plan_hold_on_hinges_equals_the_configuration_manifold_formula(humanoid_xml):

@@ -77,6 +77,10 @@ def register(subparsers) -> None:
     t.add_argument("--no-plant-feet", action="store_true",
                    help="with --balance: follow the reference's planted feet as they are, not "
                         "put flat on the floor (RepairConfig.plant_feet)")
+    t.add_argument("--no-com-shift", action="store_true",
+                   help="with --balance: keep the reference's centre of mass as it is, not "
+                        "moved so its centre of pressure lies under the feet "
+                        "(RepairConfig.com_shift)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = t.add_argument_group("live generator (--generate, same descriptor flags as generate)")
     g.add_argument("--generate", action="store_true", help="track a live walknet Generator")
@@ -182,13 +186,16 @@ def run_track(args) -> int:
         raise UserError("nothing to write: give --json and/or --out")
     if args.assist and args.balance:
         raise UserError("give --assist or --balance, not both")
-    if args.no_plant_feet and not args.balance:
-        raise UserError("--no-plant-feet is a balance-mode repair: give --balance")
+    for flag in ("no_plant_feet", "no_com_shift"):
+        if getattr(args, flag) and not args.balance:
+            raise UserError(f"--{flag.replace('_', '-')} is a balance-mode repair: give "
+                            "--balance")
+    repair = RepairConfig(plant_feet=not args.no_plant_feet, com_shift=not args.no_com_shift)
     config = TrackerConfig(mode="balance" if args.balance else "assist" if args.assist else "pd",
                            feedforward=not args.no_feedforward, gain_scale=args.gain_scale,
                            swing_clearance=TrackerConfig.swing_clearance
                            if args.swing_clearance is None else args.swing_clearance,
-                           repair=RepairConfig(plant_feet=False) if args.no_plant_feet else None)
+                           repair=repair if repair != RepairConfig() else None)
     source, reference, skeleton, shape = _reference(args)
     model = _model(args, skeleton, shape)
     t0 = time.perf_counter()

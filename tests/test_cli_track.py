@@ -61,13 +61,16 @@ def test_the_swing_clearance_repair_can_be_turned_off(take, tmp_path, capsys):
     assert doc["swing_clearance_m"] == 0.0 and doc["swing_lifted_fraction"] == 0.0
 
 
-def test_balance_reports_the_repair_it_applied_and_planting_can_be_turned_off(take, tmp_path,
-                                                                            capsys):
+def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(take, tmp_path,
+                                                                             capsys):
     doc = run_json([str(take), "--balance", "--seconds", "1"], tmp_path, capsys)
     assert doc["mode"] == "balance" and doc["repair"]["plant_feet"] is True
     assert doc["balance_solver"]["solves"] > 0
+    assert doc["repair"]["com_shift"] is True
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-plant-feet"], tmp_path, capsys)
-    assert doc["repair"]["plant_feet"] is False
+    assert doc["repair"]["plant_feet"] is False and doc["repair"]["com_shift"] is True
+    doc = run_json([str(take), "--balance", "--seconds", "1", "--no-com-shift"], tmp_path, capsys)
+    assert doc["repair"]["com_shift"] is False and doc["repair"]["plant_feet"] is True
 
 
 def test_track_a_live_generator(tmp_path, capsys):
@@ -98,6 +101,7 @@ def test_track_a_live_generator(tmp_path, capsys):
     (["WALK", "--json", "x.json", "--model", "nope.xml"], "no MJCF file"),
     (["WALK", "--json", "x.json", "--swing-clearance", "-1"], "swing_clearance must be >= 0"),
     (["WALK", "--json", "x.json", "--no-plant-feet"], "give --balance"),
+    (["WALK", "--json", "x.json", "--no-com-shift"], "give --balance"),
 ])
 def test_track_refuses_bad_requests_in_one_line(take, tmp_path, capsys, args, message):
     args = [str(take) if a == "WALK" else str(tmp_path / a) if a.endswith((".json", ".xml", ".bvh"))

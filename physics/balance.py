@@ -738,18 +738,24 @@ class MotionReference:
         # of mass needs lies under the feet (physics/centroidal.py), the feet kept in place.
         self.com_shift = np.zeros((len(self.qpos), 2))
         if repair.com_shift:
-            wanted = cop_shift(lipm_cop(self.com, self.com_acc), self.com[:, 2],
-                               self.supports(self.cop_config.touch_height), fps, self.cop_config)
-            # The legs that hold the feet carry part of the mass: the pelvis moves further.
-            shift = wanted @ np.linalg.inv(self._com_per_pelvis()).T
-            # Sub-millimetre moves (the solver's tolerance) are not worth a frame's IK.
-            self.com_shift = np.where(np.abs(shift) < 1e-4, 0.0, shift)
-            self.qpos[:, :2] += self.com_shift
-            back = np.zeros_like(self.foot_pos)
-            back[..., :2] = -self.com_shift[:, None, :]
-            # A centimetre's translation: two damped least-squares steps hold the feet to a
-            # fraction of a millimetre (four cost the repair a fifth more).
-            self._move_feet(back, iterations=2)
+            self._shift_com()
+
+    def _shift_com(self) -> None:
+        """The pelvis moved by the centre-of-mass re-planning's shift (``self.com_shift``,
+        (T, 2) m), the feet held where they were."""
+        wanted = cop_shift(lipm_cop(self.com, self.com_acc), self.com[:, 2],
+                           self.supports(self.cop_config.touch_height), self.fps,
+                           self.cop_config)
+        # The legs that hold the feet carry part of the mass: the pelvis moves further.
+        shift = wanted @ np.linalg.inv(self._com_per_pelvis()).T
+        # Sub-millimetre moves (the solver's tolerance) are not worth a frame's IK.
+        self.com_shift = np.where(np.abs(shift) < 1e-4, 0.0, shift)
+        self.qpos[:, :2] += self.com_shift
+        back = np.zeros_like(self.foot_pos)
+        back[..., :2] = -self.com_shift[:, None, :]
+        # A centimetre's translation: two damped least-squares steps hold the feet to
+        # millimetres (four cost the repair a fifth more).
+        self._move_feet(back, iterations=2)
 
     def _move_feet(self, offsets: np.ndarray, rotations: np.ndarray | None = None,
                    toes: bool = False, iterations: int | None = None) -> None:

@@ -97,7 +97,7 @@ class RepairConfig:
     # touch (physics/centroidal.py): the pelvis shifted in the floor plane, the feet kept where
     # they were by leg IK. Balance mode on a whole Motion only (it looks ahead). Why: posed on
     # this body, the linear-inverted-pendulum centre of pressure of recorded Bandai walks lies
-    # outside the touching soles by a mean 0.2-8 cm per take (fast walks the most); shifts of
+    # outside the touching soles by a mean 0.1-8 cm per take (fast walks the most); shifts of
     # 0.3-2 cm bring it inside. On 198 runs of the 22 walks of
     # benchmarks/results/balance_settings.txt: 130 without a fall instead of 112, 88 falls
     # instead of 108, MPJPE (median of nine starts' medians) 12.4 cm instead of 12.7.

@@ -33,11 +33,11 @@ a low-level servo holds the plan: the QP torque plus a PD on the difference betw
 the one the QP's accelerations predict. A failed solve (degenerate, solver failure, time-out,
 non-finite result) is counted, logged, and that control period falls back to a PD step.
 
-:class:`BalanceTracking` is the ``"balance"`` mode of :class:`physics.tracking.Tracker`.
+:class:`BalanceTracking` is the ``"balance"`` mode of :class:`physics.tracking.Tracker`; the
+reference states it follows, repaired, come from :mod:`physics.reference`.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -46,14 +46,10 @@ from functools import lru_cache
 
 import mujoco
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from physics.centroidal import CopShiftConfig, cop_shift, lipm_cop, support_halfspaces
 from physics.qp import CondensedQP, QPResult
-from physics.repair import (RepairConfig, clearance, floor_lift, foot_bodies, foot_lock_offsets,
-                            flatten_rotations, leg_dofs, lock_feet, plant_offsets, planted_feet,
-                            sole_boxes, sole_face_corners, subtree_geoms, swing_lift,
-                            toe_bodies)
+from physics.reference import MotionReference, ReferenceState, StreamReference
+from physics.repair import RepairConfig, foot_bodies, leg_dofs, planted_feet, swing_lift
 
 log = logging.getLogger(__name__)
 
@@ -147,32 +143,6 @@ class BalanceConfig:
             raise ValueError(f"friction must be positive, got {self.friction}")
         if self.max_contacts < 1:
             raise ValueError(f"max_contacts must be at least 1, got {self.max_contacts}")
-
-
-@dataclass
-class ReferenceState:
-    """The kinematic target at one instant, in MuJoCo's coordinates.
-
-    qpos (nq,), qvel (nv,), qacc (nv,): the reference's generalised coordinates and derivatives;
-    com, com_vel, com_acc (3,): its centre of mass.
-    """
-
-    qpos: np.ndarray
-    qvel: np.ndarray
-    qacc: np.ndarray
-    com: np.ndarray
-    com_vel: np.ndarray
-    com_acc: np.ndarray
-    # Feet (F in the controller's order): world pose, velocity and acceleration; None: no tasks.
-    foot_pos: np.ndarray | None = None
-    foot_vel: np.ndarray | None = None
-    foot_acc: np.ndarray | None = None
-    foot_quat: np.ndarray | None = None     # (F, 4) w, x, y, z
-    foot_angvel: np.ndarray | None = None
-    foot_angacc: np.ndarray | None = None
-    foot_clearance: np.ndarray | None = None   # (F,) m from the foot's geoms to the floor
-    sole_vel: np.ndarray | None = None         # (F, 3) velocity of the foot's lowest point
-    time_to_plant: np.ndarray | None = None    # (F,) s until the reference plants each foot
 
 
 @dataclass
@@ -680,304 +650,10 @@ class BalanceController:
         return self._tau + self._servo_kp * err + self._servo_kd * (v_pred - data.qvel[6:])
 
 
-# --------------------------------------------------------------------------------------------
-# References
-
-
-class MotionReference:
-    """Reference states sampled at any time from frames of ``qpos`` at a fixed rate.
-
-    qpos: (T, nq) frames in MuJoCo's coordinates; velocities and accelerations are central finite
-    differences (``mj_differentiatePos``), the centre of mass and the feet come from the model's
-    own kinematics. Between frames, positions are interpolated on the configuration manifold and
-    derivatives linearly; past the last frame the reference holds it. The per-frame arrays are
-    read at construction into the interpolation table: change ``qpos`` and call
-    ``_kinematics()`` again rather than editing them in place.
-    """
-
-    def __init__(self, model: mujoco.MjModel, qpos: np.ndarray, fps: float, feet: list[int],
-                 repair: RepairConfig | None = None):
-        qpos = np.asarray(qpos, dtype=float)
-        if qpos.ndim != 2 or qpos.shape[1] != model.nq or len(qpos) < 2:
-            raise ValueError(f"reference qpos must have shape (T >= 2, {model.nq}), got "
-                             f"{qpos.shape}")
-        if not np.all(np.isfinite(qpos)):
-            raise ValueError("reference qpos contain NaN or infinite values")
-        self.model, self.fps, self.feet = model, float(fps), list(feet)
-        self.repair = repair = repair or RepairConfig()
-        self.cop_config = CopShiftConfig()
-        self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
-        self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
-                           for b, gs in zip(self.feet, self._foot_geoms)]
-        self._legs = leg_dofs(model, self.feet)
-        self._toes = toe_bodies(model, self.feet)
-        # A sole's normal is a box's own z axis; feet of other shapes are planted, not turned.
-        boxes = self._sole_geom + [t[2] for t in self._toes]
-        self._flatten = all(model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes)
-        self._floor_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
-        self._boxes = np.array([g for gs in self._foot_geoms for g in sole_boxes(model, gs)], int)
-        self.qpos = qpos.copy()
-        self._kinematics()
-        # Repair: raise the body where the reference's feet dip below the floor (the physics
-        # cannot follow them there); the lift is reported as ``floor_lift``.
-        self.floor_lift = floor_lift(self.foot_clearance,
-                                     np.linalg.norm(self.sole_vel[..., :2], axis=-1), fps, repair)
-        if np.any(self.floor_lift > 0):
-            self.qpos[:, 2] += self.floor_lift
-            self._kinematics()
-        # Repair: planted feet stay where they landed (the physics cannot slide them), and rest
-        # flat on the floor, neither above nor below it (see RepairConfig).
-        self.foot_lock = np.zeros_like(self.foot_pos)
-        if repair.foot_lock:
-            self.foot_lock = foot_lock_offsets(self.sole_vel, self._planted, fps, repair.lock_limit)
-        if repair.plant_feet:
-            self._plant_feet()
-        elif np.any(self.foot_lock != 0):
-            self._move_feet(self.foot_lock)
-        # Repair: the pelvis moved in the floor plane so that the centre of pressure the centre
-        # of mass needs lies under the feet (physics/centroidal.py), the feet kept in place.
-        self.com_shift = np.zeros((len(self.qpos), 2))
-        if repair.com_shift:
-            self._shift_com()
-
-    def _shift_com(self) -> None:
-        """The pelvis moved by the centre-of-mass re-planning's shift (``self.com_shift``,
-        (T, 2) m), the feet held where they were."""
-        wanted = cop_shift(lipm_cop(self.com, self.com_acc), self.com[:, 2],
-                           self.supports(self.cop_config.touch_height), self.fps,
-                           self.cop_config)
-        # The legs that hold the feet carry part of the mass: the pelvis moves further.
-        shift = wanted @ np.linalg.inv(self._com_per_pelvis()).T
-        # Sub-millimetre moves (the solver's tolerance) are not worth a frame's IK.
-        self.com_shift = np.where(np.abs(shift) < 1e-4, 0.0, shift)
-        self.qpos[:, :2] += self.com_shift
-        back = np.zeros_like(self.foot_pos)
-        back[..., :2] = -self.com_shift[:, None, :]
-        # A centimetre's translation: two damped least-squares steps hold the feet to
-        # millimetres (four cost the repair a fifth more).
-        self._move_feet(back, iterations=2)
-
-    def _move_feet(self, offsets: np.ndarray, rotations: np.ndarray | None = None,
-                   toes: bool = False, iterations: int | None = None) -> None:
-        """Feet (or their toes) moved by (T, F, 3) offsets and turned by world rotation vectors,
-        by inverse kinematics (:func:`lock_feet`, ``iterations`` steps instead of the repair's
-        ``lock_iterations``); the kinematics recomputed."""
-        if not (np.any(offsets != 0) or (rotations is not None and np.any(rotations != 0))):
-            return
-        if toes:
-            bodies, dofs = [t[0] for t in self._toes], [t[1] for t in self._toes]
-        else:
-            bodies, dofs = self.feet, self._legs
-        repair = (self.repair if iterations is None
-                  else dataclasses.replace(self.repair, lock_iterations=iterations))
-        self.qpos = lock_feet(self.model, self.qpos, bodies, dofs, offsets, repair,
-                              rotations=rotations)
-        self._kinematics()
-
-    def _plant_feet(self) -> None:
-        """Planted feet rolled flat about their lowest point (the foot lock's offsets applied
-        with it), their toes turned flat, then moved onto the floor."""
-        turn = (flatten_rotations(self.sole_up, self._planted, self.fps, self.repair)
-                if self._flatten else np.zeros_like(self.foot_pos))
-        arm = self.foot_pos - self.sole_point
-        roll = Rotation.from_rotvec(turn.reshape(-1, 3)).apply(arm.reshape(-1, 3))
-        self._move_feet(self.foot_lock + roll.reshape(arm.shape) - arm, turn)
-        if self._toes and self._flatten:
-            # A flat foot box with its toes bent down still stands on the toes.
-            turn = flatten_rotations(self.toe_up, self._planted, self.fps, self.repair)
-            self._move_feet(np.zeros_like(turn), turn, toes=True)
-        # Only now are the soles' heights known.
-        down = np.zeros_like(self.foot_pos)
-        down[..., 2] = plant_offsets(self.foot_clearance, self._planted, self.fps, self.repair)
-        self._move_feet(down)
-
-    def _com_per_pelvis(self, step: float = 0.01) -> np.ndarray:
-        """(2, 2) floor-plane shift of the centre of mass per metre of pelvis shift with the
-        feet held in place, probed by inverse kinematics on the middle frame."""
-        t = len(self.qpos) // 2
-        q = np.repeat(self.qpos[t:t + 1], 3, axis=0)
-        q[1, 0] += step
-        q[2, 1] += step
-        back = np.zeros((3, len(self.feet), 3))
-        back[1, :, 0] = back[2, :, 1] = -step
-        q = lock_feet(self.model, q, self.feet, self._legs, back, self.repair)
-        d = mujoco.MjData(self.model)
-        root = int(self.model.jnt_bodyid[0])
-        com = []
-        for qi in q:
-            d.qpos[:] = qi
-            mujoco.mj_kinematics(self.model, d)
-            mujoco.mj_comPos(self.model, d)
-            com.append(d.subtree_com[root][:2].copy())
-        return np.stack([com[1] - com[0], com[2] - com[0]], axis=1) / step
-
-    def supports(self, touch_height: float) -> list:
-        """Per frame, the half-planes of the floor polygon under the sole-face corners that are
-        within ``touch_height`` of the floor (None where fewer than three touch)."""
-        out = []
-        for corners in self.sole_corners:
-            pts = corners[corners[:, 2] < touch_height, :2]
-            out.append(support_halfspaces(pts, self.cop_config.margin))
-        return out
-
-    def _kinematics(self) -> None:
-        """Derivatives, centre of mass and feet of every frame of ``self.qpos``."""
-        model, qpos, fps = self.model, self.qpos, self.fps
-        T, nv = len(qpos), model.nv
-        self.qvel = np.zeros((T, nv))
-        for t in range(T):
-            t0, t1 = max(t - 1, 0), min(t + 1, T - 1)
-            mujoco.mj_differentiatePos(model, self.qvel[t], (t1 - t0) / fps, qpos[t0], qpos[t1])
-        self.qacc = np.gradient(self.qvel, 1.0 / fps, axis=0)
-        # Frame-to-frame steps on the configuration manifold, for interpolation.
-        self._dq = np.zeros((T - 1, nv))
-        for t in range(T - 1):
-            mujoco.mj_differentiatePos(model, self._dq[t], 1.0, qpos[t], qpos[t + 1])
-        d = mujoco.MjData(model)
-        F = len(self.feet)
-        self.com = np.zeros((T, 3))
-        self.foot_pos = np.zeros((T, F, 3))
-        self.foot_quat = np.zeros((T, F, 4))
-        self.foot_vel = np.zeros((T, F, 3))
-        self.foot_angvel = np.zeros((T, F, 3))
-        self.foot_clearance = np.zeros((T, F))
-        self.sole_vel = np.zeros((T, F, 3))
-        self.sole_up = np.zeros((T, F, 3))
-        self.sole_point = np.zeros((T, F, 3))
-        self.toe_up = np.zeros((T, F, 3))
-        box_pos = np.zeros((T, len(self._boxes), 3))
-        box_mat = np.zeros((T, len(self._boxes), 9))
-        jac = np.zeros((6, nv))
-        root = int(model.jnt_bodyid[0])
-        for t in range(T):
-            d.qpos[:] = qpos[t]
-            mujoco.mj_kinematics(model, d)
-            mujoco.mj_comPos(model, d)
-            self.com[t] = d.subtree_com[root]
-            box_pos[t], box_mat[t] = d.geom_xpos[self._boxes], d.geom_xmat[self._boxes]
-            for f, b in enumerate(self.feet):
-                self.foot_pos[t, f] = d.xpos[b]
-                # The sole's normal: the foot box's own z axis (physics/bodyplan.py builds it
-                # flat in the mean stance pose).
-                self.sole_up[t, f] = d.geom_xmat[self._sole_geom[f]][[2, 5, 8]]
-                if self._toes:
-                    self.toe_up[t, f] = d.geom_xmat[self._toes[f][2]][[2, 5, 8]]
-                self.foot_quat[t, f] = d.xquat[b]
-                mujoco.mj_jacBody(model, d, jac[:3], jac[3:], b)
-                vel = jac @ self.qvel[t]
-                self.foot_vel[t, f], self.foot_angvel[t, f] = vel[:3], vel[3:]
-                self.foot_clearance[t, f], g, point = clearance(model, d, self._foot_geoms[f],
-                                                                self._floor_geoms)
-                self.sole_point[t, f] = point
-                mujoco.mj_jac(model, d, jac[:3], None, point, model.geom_bodyid[g])
-                self.sole_vel[t, f] = jac[:3] @ self.qvel[t]
-        # (T, 4 B, 3) corners of every sole face (the support polygon's candidates).
-        self.sole_corners = sole_face_corners(box_pos, box_mat, model.geom_size[self._boxes]
-                                              ).reshape(T, -1, 3)
-        dt = 1.0 / fps
-        self.com_vel = np.gradient(self.com, dt, axis=0)
-        self.com_acc = np.gradient(self.com_vel, dt, axis=0)
-        self.foot_acc = np.gradient(self.foot_vel, dt, axis=0)
-        self.foot_angacc = np.gradient(self.foot_angvel, dt, axis=0)
-        self.duration = (T - 1) / fps
-        # Seconds until each foot is next planted (0 while planted; the take's end if never).
-        repair = self.repair
-        planted = ((self.foot_clearance < repair.plant_height)
-                   & (np.linalg.norm(self.sole_vel[..., :2], axis=-1) < repair.plant_speed))
-        self._planted = planted
-        self.time_to_plant = np.zeros((T, F))
-        nxt = np.full(F, float(T - 1))
-        for t in range(T - 1, -1, -1):
-            nxt = np.where(planted[t], t, nxt)
-            self.time_to_plant[t] = (nxt - t) * dt
-        # Everything :meth:`at` interpolates linearly, side by side in one array: one
-        # interpolation per query instead of thirteen (queried a hundred times a second).
-        parts = [self.qvel, self.qacc, self.com, self.com_vel, self.com_acc, self.foot_pos,
-                 self.foot_vel, self.foot_acc, self.foot_angvel, self.foot_angacc,
-                 self.foot_clearance, self.sole_vel, self.time_to_plant]
-        self._packed = np.concatenate([x.reshape(T, -1) for x in parts], axis=1)
-        self._slices, i = [], 0
-        for x in parts:
-            n = int(np.prod(x.shape[1:]))
-            self._slices.append((slice(i, i + n), x.shape[1:]))
-            i += n
-
-    def at(self, time_s: float) -> ReferenceState:
-        f = float(np.clip(time_s, 0.0, self.duration)) * self.fps
-        k = min(int(f), len(self.qpos) - 2)
-        u = f - k
-        q = self.qpos[k].copy()
-        mujoco.mj_integratePos(self.model, q, self._dq[k], u)
-
-        row = (1 - u) * self._packed[k] + u * self._packed[k + 1]
-        (qvel, qacc, com, com_vel, com_acc, foot_pos, foot_vel, foot_acc, foot_angvel,
-         foot_angacc, clearance, sole_vel, to_plant) = [row[sl].reshape(shape)
-                                                        for sl, shape in self._slices]
-        quat = np.array([_slerp(self.foot_quat[k, i], self.foot_quat[k + 1, i], u)
-                         for i in range(len(self.feet))]).reshape(-1, 4)
-        return ReferenceState(q, qvel, qacc, com, com_vel, com_acc, foot_pos, foot_vel, foot_acc,
-                              quat, foot_angvel, foot_angacc, clearance, sole_vel,
-                              None if self.time_to_plant is None else to_plant)
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
-    """Spherical interpolation of unit quaternions (w, x, y, z), the short way round."""
-    if np.dot(q0, q1) < 0:
-        q1 = -q1
-    dv = np.zeros(3)
-    mujoco.mju_subQuat(dv, q1, q0)
-    out = q0.copy()
-    mujoco.mju_quatIntegrate(out, dv, u)
-    return out
 
 
 # --------------------------------------------------------------------------------------------
 # The Tracker's "balance" mode
-
-
-class StreamReference:
-    """Reference states from a live pose stream, one frame of lookahead.
-
-    The tracker hands each frame's start and end qpos; the last ``window`` frames are kept and
-    a :class:`MotionReference` over them answers queries between the last two (derivatives
-    there are one-sided at the newest frame; when feet will land is unknown, so the controller
-    falls back to its ``time_to_land_s``).
-    """
-
-    def __init__(self, model: mujoco.MjModel, fps: float, feet: list[int],
-                 repair: RepairConfig | None = None, window: int = 6):
-        # The foot lock needs a stance's landing frame, which a short window may not hold; the
-        # planting repair fades in before a landing the stream has not shown yet, and re-solving
-        # its inverse kinematics over the window every frame cost 7 ms a frame (the balance
-        # tracker's real-time factor on the default checkpoint's walk fell from 6.0 to 2.5);
-        # the centre-of-mass re-planning needs the accelerations ahead of the newest frame.
-        repair = repair or RepairConfig()
-        if repair.foot_lock:
-            log.info("foot_lock is not applied to a live stream (no landing frame to lock to)")
-        if repair.foot_lock or repair.plant_feet or repair.com_shift:
-            repair = dataclasses.replace(repair, foot_lock=False, plant_feet=False,
-                                         com_shift=False)
-        self.model, self.fps, self.feet, self.repair = model, float(fps), feet, repair
-        self.window = int(window)
-        self._frames: list[np.ndarray] = []
-        self._t0 = 0.0
-        self._ref: MotionReference | None = None
-
-    def push(self, time_s: float, q_from: np.ndarray, q_to: np.ndarray) -> None:
-        """The frame starting at ``time_s`` goes from ``q_from`` to ``q_to``."""
-        if not self._frames or not np.allclose(self._frames[-1], q_from):
-            self._frames = [q_from.copy()]          # first frame, or a jump (a reset)
-        self._frames.append(q_to.copy())
-        self._frames = self._frames[-self.window:]
-        self._t0 = time_s - (len(self._frames) - 2) / self.fps
-        self._ref = MotionReference(self.model, np.array(self._frames), self.fps, self.feet,
-                                    self.repair)
-        self._ref.time_to_plant = None
-
-    def at(self, time_s: float) -> ReferenceState:
-        if self._ref is None:
-            raise RuntimeError("StreamReference.at before any frame was pushed")
-        return self._ref.at(time_s - self._t0)
 
 
 class BalanceTracking:

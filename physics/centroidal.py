@@ -12,7 +12,7 @@ so a small horizontal shift d(t) of the centre of mass moves it by d - (c_z / g)
 finds the least shift (smooth, and small in position) that brings p inside the support polygon
 of the feet that touch the floor in each frame (a dynamics filter in the sense of Yamane &
 Nakamura 2003, on the centroidal model only): one sparse quadratic program over the whole
-reference, soft constraints so it is always feasible. :class:`physics.balance.MotionReference`
+reference, soft constraints so it is always feasible. :class:`physics.reference.MotionReference`
 applies the shift to the pelvis and keeps the feet where they were by leg inverse kinematics.
 
 Angular momentum is left out: the balance QP damps it rather than tracking it, and the

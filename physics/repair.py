@@ -36,7 +36,7 @@ so what the repair changed shows there (MPJPE, foot sliding, penetration).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np

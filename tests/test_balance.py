@@ -1,4 +1,5 @@
-"""The balance controller (physics/balance.py, physics/qp.py, physics/repair.py) as a specification.
+"""The balance controller (physics/balance.py, physics/qp.py, physics/reference.py,
+physics/repair.py) as a specification.
 
 Pure pieces first (friction pyramid, the condensed QP, capture-point stepping, reference repair),
 then the controller on a humanoid built from the synthetic skeleton inside the Tracker: it runs as
@@ -15,13 +16,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from physics.balance import (BalanceConfig, BalanceController, MotionReference, Rows,
-                             StreamReference, foot_bodies, leg_dofs, pyramid_basis,
+from physics.balance import (BalanceConfig, BalanceController, Rows, pyramid_basis,
                              pyramid_basis_batch, step_offset)
 from physics.mjcf import build_humanoid, load_humanoid
 from physics.qp import CondensedQP, condense, reduced_objective
-from physics.repair import (RepairConfig, flatten_rotations, floor_lift, foot_lock_offsets,
-                            lock_feet, plant_offsets, planted_feet, swing_lift)
+from physics.reference import MotionReference, StreamReference
+from physics.repair import (RepairConfig, flatten_rotations, floor_lift, foot_bodies,
+                            foot_lock_offsets, leg_dofs, lock_feet, plant_offsets, planted_feet,
+                            swing_lift)
 from physics.tracking import Tracker, TrackerConfig
 from walknet.synthetic import make_walk
 

@@ -51,8 +51,6 @@ class ReferenceState:
     time_to_plant: np.ndarray | None = None    # (F,) s until the reference plants each foot
 
 
-
-
 class MotionReference:
     """Reference states sampled at any time from frames of ``qpos`` at a fixed rate.
 

@@ -126,6 +126,10 @@ def cop_shift(cop: np.ndarray, height: np.ndarray, supports: list, fps: float,
             normals.append(A)
             rhs.append(b - A @ cop[t])
     normals, rhs = np.concatenate(normals), np.concatenate(rhs)
+    if np.all(rhs >= 0):
+        # Already inside everywhere: no shift is the optimum (and OSQP's polish would print that
+        # it found no active constraint).
+        return np.zeros((T, 2))
     m = len(frames)
     # Variables: d_x (T), d_y (T), one slack per frame (T).
     n = 3 * T

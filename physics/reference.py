@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from physics.centroidal import CopShiftConfig, cop_shift, lipm_cop, support_halfspaces
+from physics.centroidal import cop_shift, lipm_cop, support_halfspaces
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_lock_offsets,
                             flatten_rotations, leg_dofs, lock_feet, plant_offsets, sole_boxes,
                             sole_face_corners, subtree_geoms, toe_bodies)
@@ -72,7 +72,7 @@ class MotionReference:
             raise ValueError("reference qpos contain NaN or infinite values")
         self.model, self.fps, self.feet = model, float(fps), list(feet)
         self.repair = repair = repair or RepairConfig()
-        self.cop_config = CopShiftConfig()
+        self.cop_config = repair.com_shift_config
         self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
         self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
                            for b, gs in zip(self.feet, self._foot_geoms)]

@@ -36,11 +36,13 @@ so what the repair changed shows there (MPJPE, foot sliding, penetration).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 from scipy.ndimage import uniform_filter1d
+
+from physics.centroidal import CopShiftConfig
 
 
 @dataclass
@@ -102,6 +104,7 @@ class RepairConfig:
     # benchmarks/results/balance_settings.txt: 130 without a fall instead of 112, 88 falls
     # instead of 108, MPJPE (median of nine starts' medians) 12.4 cm instead of 12.7.
     com_shift: bool = True
+    com_shift_config: CopShiftConfig = field(default_factory=CopShiftConfig)
 
     def __post_init__(self):
         for name in ("lift_gain", "lift_speed", "lift_max", "min_clearance", "clear_speed",

@@ -723,3 +723,8 @@ def test_com_shift_moves_the_pelvis_until_the_feet_can_give_the_centre_of_pressu
     moved = np.linalg.norm(shifted.foot_pos - plain.foot_pos, axis=-1)[plain._planted]
     # A straight stance leg reaches less; two IK steps hold feet to millimetres, not microns.
     assert np.median(moved) < 0.005 and moved.max() < 0.02
+    # The re-planning's own settings come with the repair's.
+    small = MotionReference(model, qpos, fps, feet,
+                            RepairConfig(com_shift_config=CopShiftConfig(max_shift=0.002)))
+    assert np.abs(small.com_shift).max() < 0.004      # the pelvis moves further than the CoM
+    assert beyond(small) > beyond(shifted)

@@ -190,12 +190,12 @@ def run_track(args) -> int:
         if getattr(args, flag) and not args.balance:
             raise UserError(f"--{flag.replace('_', '-')} is a balance-mode repair: give "
                             "--balance")
-    repair = RepairConfig(plant_feet=not args.no_plant_feet, com_shift=not args.no_com_shift)
     config = TrackerConfig(mode="balance" if args.balance else "assist" if args.assist else "pd",
                            feedforward=not args.no_feedforward, gain_scale=args.gain_scale,
                            swing_clearance=TrackerConfig.swing_clearance
                            if args.swing_clearance is None else args.swing_clearance,
-                           repair=repair if repair != RepairConfig() else None)
+                           repair=RepairConfig(plant_feet=not args.no_plant_feet,
+                                               com_shift=not args.no_com_shift))
     source, reference, skeleton, shape = _reference(args)
     model = _model(args, skeleton, shape)
     t0 = time.perf_counter()

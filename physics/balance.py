@@ -547,10 +547,15 @@ class BalanceController:
             self.last_lam = res.lam
         else:
             self._fallback = True
-            target, hq = ref.qpos.copy(), self._hinge_qpos
-            target[hq] = data.qpos[hq] + wrap_angle(target[hq] - data.qpos[hq])
-            self._fallback_target = (target, ref.qvel.copy())
+            self._fallback_target = (self.nearest_turn(ref.qpos, data.qpos), ref.qvel.copy())
         return res.ok
+
+    def nearest_turn(self, qpos: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """A copy of ``qpos`` (nq,) with each hinge angle moved by whole turns to the one
+        nearest ``near``'s (the same pose)."""
+        q, h = qpos.copy(), self._hinge_qpos
+        q[h] = near[h] + wrap_angle(q[h] - near[h])
+        return q
 
     def _record(self, res: QPResult, seconds: float, data: mujoco.MjData) -> None:
         st = self.stats
@@ -716,27 +721,30 @@ class BalanceTracking:
         not zero after a jump), the tracker's own for a live stream."""
         if self._reference is None and self._stream is None:
             t0 = time.perf_counter()
-            self._reference = self._motion_reference()
+            self._build_reference()
             self.tracker.wall_s += time.perf_counter() - t0     # the repair counts as tracking
         if self._reference is None:
             return qpos, qvel
         state = self._reference.at(time_s)
-        q = state.qpos.copy()
         # The reference's hinge angles are unwrapped over the take (a joint that spins in a
         # generated walk reaches 4 pi); started there, a joint far outside its range explodes.
-        hinges = self.controller._hinge_qpos
-        q[hinges] = qpos[hinges] + wrap_angle(q[hinges] - qpos[hinges])
+        q = self.controller.nearest_turn(state.qpos, qpos)
         # A reference that jumps (a generator's re-seed) has no velocity to start with.
         moving = np.any(qvel) and self.tracker._continuous(state.qvel)
         return q, state.qvel.copy() if moving else np.zeros_like(qvel)
 
+    def _build_reference(self) -> None:
+        """The whole Motion repaired, or for a live stream a StreamReference."""
+        self._reference = self._motion_reference()
+        if self._reference is None:
+            tr = self.tracker
+            self._stream = StreamReference(tr.model, tr.config.fps, self.feet, self.repair)
+
     def frame(self, q_from: np.ndarray, q_to: np.ndarray, v_ref: np.ndarray) -> None:
         tr = self.tracker
         self._frame_t = tr.frame / tr.config.fps
-        if self._reference is None and self._stream is None:
-            self._reference = self._motion_reference()
-            if self._reference is None:
-                self._stream = StreamReference(tr.model, tr.config.fps, self.feet, self.repair)
+        if self._reference is None and self._stream is None:   # a mode set after the start
+            self._build_reference()
         if self._stream is not None:
             self._stream.push(self._frame_t, q_from, q_to)
         self._i = 0

@@ -72,7 +72,6 @@ class MotionReference:
             raise ValueError("reference qpos contain NaN or infinite values")
         self.model, self.fps, self.feet = model, float(fps), list(feet)
         self.repair = repair = repair or RepairConfig()
-        self.cop_config = repair.com_shift_config
         self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
         self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
                            for b, gs in zip(self.feet, self._foot_geoms)]
@@ -110,9 +109,9 @@ class MotionReference:
     def _shift_com(self) -> None:
         """The pelvis moved by the centre-of-mass re-planning's shift (``self.com_shift``,
         (T, 2) m), the feet held where they were."""
+        cfg = self.repair.com_shift_config
         wanted = cop_shift(lipm_cop(self.com, self.com_acc), self.com[:, 2],
-                           self.supports(self.cop_config.touch_height), self.fps,
-                           self.cop_config)
+                           self.supports(cfg.touch_height), self.fps, cfg)
         # The legs that hold the feet carry part of the mass: the pelvis moves further.
         shift = wanted @ np.linalg.inv(self._com_per_pelvis()).T
         # Sub-millimetre moves (the solver's tolerance) are not worth a frame's IK.
@@ -184,7 +183,7 @@ class MotionReference:
         out = []
         for corners in self.sole_corners:
             pts = corners[corners[:, 2] < touch_height, :2]
-            out.append(support_halfspaces(pts, self.cop_config.margin))
+            out.append(support_halfspaces(pts, self.repair.com_shift_config.margin))
         return out
 
     def _kinematics(self) -> None:

@@ -707,7 +707,7 @@ def test_com_shift_moves_the_pelvis_until_the_feet_can_give_the_centre_of_pressu
 
     def beyond(ref):
         """Mean distance (m) of the needed centre of pressure outside the touching soles."""
-        sup = ref.supports(ref.cop_config.touch_height)
+        sup = ref.supports(ref.repair.com_shift_config.touch_height)
         cop = lipm_cop(ref.com, ref.com_acc)
         return np.nanmean([outside(p, s) for p, s in zip(cop, sup)])
 

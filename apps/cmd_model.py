@@ -13,7 +13,9 @@ _TRAIN_FLAGS = {  # option -> TrainConfig field, for the options a resumed run m
     "momentum": "momentum", "weight_decay": "weight_decay", "cd_k": "cd_k",
     "past_noise": "past_noise", "affect_jitter": "affect_jitter",
     "balance_affect": "balance_affect", "rollout_steps": "rollout_steps",
-    "rollout_fraction": "rollout_fraction", "seed": "seed", "threads": "threads",
+    "rollout_fraction": "rollout_fraction", "free_weight": "free_weight",
+    "free_chains": "free_chains", "free_steps": "free_steps", "free_life": "free_life",
+    "seed": "seed", "threads": "threads",
 }
 
 
@@ -21,8 +23,9 @@ _TRAIN_FLAGS = {  # option -> TrainConfig field, for the options a resumed run m
 # checks they agree with the dataclass).
 TRAIN_DEFAULTS = {"epochs": 3000, "batch_size": 100, "learning_rate": 1e-3, "momentum": 0.9,
                   "weight_decay": 2e-4, "cd_k": 1, "past_noise": 0.0, "affect_jitter": 0.0,
-                  "balance_affect": 0.0, "rollout_steps": 0, "rollout_fraction": 0.5, "seed": 0,
-                  "threads": 1}
+                  "balance_affect": 0.0, "rollout_steps": 0, "rollout_fraction": 0.5,
+                  "free_weight": 0.0, "free_chains": 32, "free_steps": 6, "free_life": 300,
+                  "seed": 0, "threads": 1}
 
 
 def register(subparsers) -> None:
@@ -64,6 +67,21 @@ def register(subparsers) -> None:
     p.add_argument("--rollout-fraction", type=float, default=None,
                    help="share of each minibatch's windows given such a past (default "
                         f"{d.rollout_fraction:g})")
+    p.add_argument("--free-weight", type=float, default=None,
+                   help="W: penalise persistent free-running chains under random descriptors of "
+                        "the whole request box for leaving the data's feature ranges or standing "
+                        f"still, times W (walknet.freerun; default {d.free_weight:g}: off)")
+    p.add_argument("--free-chains", type=int, default=None,
+                   help=f"how many such chains (default {d.free_chains})")
+    p.add_argument("--free-steps", type=int, default=None,
+                   help=f"frames each chain runs, and is penalised over, per minibatch "
+                        f"(default {d.free_steps})")
+    p.add_argument("--free-life", type=int, default=None,
+                   help=f"frames before a chain restarts from a recorded window under a new "
+                        f"descriptor (default {d.free_life})")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this checkpoint's weights (fine-tuning on the same data, "
+                        "skeleton, features and labels) instead of random ones")
     p.add_argument("--seed", type=int, default=None, help=f"default {d.seed}")
     p.add_argument("--threads", type=int, default=None,
                    help=f"torch threads; the same seed and threads give the same weights "
@@ -116,6 +134,11 @@ def run_train(args) -> int:
 
     given = {field: getattr(args, opt) for opt, field in _TRAIN_FLAGS.items()
              if getattr(args, opt) is not None}
+    if args.resume and args.init is not None:
+        raise UserError("--init starts a new training from a checkpoint's weights; --resume "
+                        "continues the one in --out: give one of them")
+    if args.init is not None and not args.init.exists():
+        raise UserError(f"--init: no checkpoint at {args.init}")
     if args.resume and not args.out.exists():
         raise UserError(f"--resume: no checkpoint at {args.out} to continue")
     if not args.resume and args.out.exists():
@@ -142,9 +165,22 @@ def run_train(args) -> int:
         if args.epochs is not None:
             given["epochs"] = args.epochs
         config = TrainConfig(**given)
-        model = FCRBMConfig(n_visible=data.spec.num_features, n_context=data.table.size,
-                            n_hidden=args.hidden, n_factors=args.factors, n_past=data.n_past)
-        ck = train(data, args.out, config, model, progress=not args.no_progress)
+        init = None
+        if args.init is not None:
+            from walknet.checkpoint import Checkpoint
+
+            init = Checkpoint.load(args.init)
+            have = (init.fcrbm.n_hidden, init.fcrbm.n_factors)
+            if (args.hidden, args.factors) != have:
+                raise UserError(f"--init {args.init} has {have[0]} hidden units and {have[1]} "
+                                f"factors; --hidden {args.hidden} --factors {args.factors} "
+                                "cannot change them")
+            model = None
+        else:
+            model = FCRBMConfig(n_visible=data.spec.num_features, n_context=data.table.size,
+                                n_hidden=args.hidden, n_factors=args.factors,
+                                n_past=data.n_past)
+        ck = train(data, args.out, config, model, progress=not args.no_progress, init=init)
     if args.slim:
         ck.stripped().save(args.out)
     r = ck.record

@@ -66,6 +66,27 @@ def test_resume_refuses_changed_settings_and_missing_files(folder, tmp_path, cap
     assert "no checkpoint" in capsys.readouterr().err
 
 
+def test_init_fine_tunes_a_checkpoint_with_the_free_running_penalty(folder, tmp_path, capsys):
+    base = tmp_path / "base.safetensors"
+    main(["train", str(folder), "--out", str(base), "--epochs", "1", *TINY])
+    out = tmp_path / "tuned.safetensors"
+    assert main(["train", str(folder), "--out", str(out), "--init", str(base), "--epochs", "1",
+                 "--free-weight", "1", "--free-chains", "4", "--free-steps", "2",
+                 *TINY]) == 0
+    ck = Checkpoint.load(out)
+    assert ck.record["init"]["epochs"] == 1 and ck.record["config"]["free_weight"] == 1.0
+    assert len(ck.record["free_penalty_per_epoch"]) == 1
+    capsys.readouterr()
+    assert main(["train", str(folder), "--out", str(out), "--init", str(base), "--resume"]) == 2
+    assert "give one of them" in capsys.readouterr().err
+    assert main(["train", str(folder), "--out", str(out), "--init", str(base), "--epochs", "1",
+                 "--hidden", "32", "--factors", "16", "--no-progress"]) == 2
+    assert "cannot change them" in capsys.readouterr().err
+    assert main(["train", str(folder), "--out", str(out), "--init",
+                 str(tmp_path / "none.safetensors")]) == 2
+    assert "--init: no checkpoint" in capsys.readouterr().err
+
+
 def test_slim_checkpoints_drop_the_optimiser_state(folder, tmp_path):
     out = tmp_path / "slim.safetensors"
     main(["train", str(folder), "--out", str(out), "--epochs", "1", "--slim", *TINY])

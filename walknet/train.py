@@ -17,7 +17,7 @@ import platform
 import signal
 import threading
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Callable
 
@@ -31,6 +31,7 @@ from walknet.checkpoint import (Checkpoint, CheckpointError, CheckpointMismatch,
 from walknet.descriptor import Descriptor, LabelTable
 from walknet.fcrbm import FCRBM, FCRBMConfig, GainBounds, PARAMETER_NAMES
 from walknet.features import FeatureSpec
+from walknet.freerun import Envelope, FreeChains
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +67,11 @@ class TrainConfig:
     conditioning: the model learns to steer a drifting past back to the data instead of
     compounding its error, which past noise teaches only for isotropic, unstructured errors.
     Windows too close to their take's start keep the recorded past.
+    ``free_weight`` (w > 0) adds the free-running penalty of :mod:`walknet.freerun`, times w, to
+    every minibatch's loss: ``free_chains`` persistent chains under random descriptors of the
+    whole request box run on the model's own output, ``free_steps`` frames per minibatch, each
+    restarting from a recorded window after ``free_life`` frames, and are penalised for leaving
+    the data's feature ranges and for standing still.
     """
 
     epochs: int = 3000
@@ -82,11 +88,16 @@ class TrainConfig:
     balance_affect: float = 0.0
     rollout_steps: int = 0
     rollout_fraction: float = 0.5
+    free_weight: float = 0.0
+    free_chains: int = 32
+    free_steps: int = 6
+    free_life: int = 300
     seed: int = 0
     threads: int = 1
 
     def __post_init__(self):
-        for name in ("epochs", "batch_size", "cd_k", "threads"):
+        for name in ("epochs", "batch_size", "cd_k", "threads", "free_chains", "free_steps",
+                     "free_life"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"TrainConfig.{name} must be a positive integer, got {v!r}")
@@ -112,6 +123,8 @@ class TrainConfig:
         if not (math.isfinite(self.rollout_fraction) and 0 < self.rollout_fraction <= 1):
             raise ValueError(f"TrainConfig.rollout_fraction must be in (0, 1], got "
                              f"{self.rollout_fraction!r}")
+        if not (math.isfinite(self.free_weight) and self.free_weight >= 0):
+            raise ValueError(f"TrainConfig.free_weight must be >= 0, got {self.free_weight!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -213,6 +226,11 @@ class TrainingData:
         z = self.z[np.minimum(starts[:, None] + np.arange(steps)[None], last)]
         return torch.from_numpy(seq), torch.from_numpy(z), torch.from_numpy(ok)
 
+    def sample_windows(self, n: int, rng: torch.Generator) -> torch.Tensor:
+        """(n, n_past, D) recorded pasts of n windows drawn uniformly with ``rng``."""
+        ends = self.current[torch.randint(len(self.current), (n,), generator=rng).numpy()]
+        return torch.from_numpy(self.frames[ends[:, None] + np.arange(-self.n_past, 0)[None]])
+
     def fingerprint(self) -> str:
         """A hash of the record and of every frame, descriptor and window position, to refuse
         resuming on other data."""
@@ -250,6 +268,9 @@ class _State:
     wall_time_s: float = 0.0
     lr_scale: float = 1.0      # halved at each divergence recovery
     recoveries: list | None = None  # [epoch, batch] where training diverged and was rolled back
+    free_sums: dict = field(default_factory=dict)      # free-running penalty parts, this epoch
+    free_history: list = field(default_factory=list)   # their means per finished epoch
+    init: dict | None = None   # the record of the checkpoint a fine-tuning started from
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -289,13 +310,28 @@ def epoch_order(seed: int, epoch: int, weights: np.ndarray | None, n: int) -> np
 
 def train(data: TrainingData, out, config: TrainConfig = TrainConfig(),
           model_config: FCRBMConfig | None = None, progress: bool = True,
-          on_batch: Callable[[int, int, float], None] | None = None) -> Checkpoint:
+          on_batch: Callable[[int, int, float], None] | None = None,
+          init: Checkpoint | None = None) -> Checkpoint:
     """Train a new FCRBM on ``data`` and save it to ``out`` (after every epoch, and on Ctrl-C with
     the state needed by :func:`resume`). Returns the final checkpoint.
 
     model_config defaults to the paper's architecture sized for the data. ``on_batch(epoch, batch,
-    recon_error)`` is called after each minibatch (progress hooks and tests).
+    recon_error)`` is called after each minibatch (progress hooks and tests). ``init``: start from
+    this checkpoint's weights instead of random ones (fine-tuning; its skeleton, features, label
+    table and architecture must be the data's, and its record is kept in the new one's as
+    ``init``); the momenta start at zero.
     """
+    if init is not None:
+        check_skeleton(init.skeleton, data.skeleton, "the training data")
+        check_features(init.spec, data.spec, "the training data")
+        if init.table.to_dict() != data.table.to_dict():
+            raise CheckpointMismatch(f"--init checkpoint has label table {init.table.to_dict()}, "
+                                     f"the data {data.table.to_dict()}")
+        if model_config is not None and model_config != init.fcrbm:
+            raise CheckpointMismatch(f"--init checkpoint has architecture "
+                                     f"{init.fcrbm.to_dict()}, asked for "
+                                     f"{model_config.to_dict()}")
+        model_config = init.fcrbm
     if model_config is None:
         model_config = FCRBMConfig(n_visible=data.spec.num_features, n_context=data.table.size,
                                    n_past=data.n_past)
@@ -305,11 +341,23 @@ def train(data: TrainingData, out, config: TrainConfig = TrainConfig(),
                          f"N={model_config.n_past}) does not fit the data "
                          f"(D={data.spec.num_features}, K={data.table.size}, N={data.n_past})")
     torch.set_num_threads(config.threads)
-    model = FCRBM(model_config, torch.Generator().manual_seed(config.seed))
+    model = FCRBM(model_config, torch.Generator().manual_seed(config.seed)) if init is None \
+        else init.model()
     momenta = {n: torch.zeros_like(p) for n, p in model.named_parameters()}
     rng = torch.Generator().manual_seed(config.seed + 1)
-    return _run(model, momenta, rng, _State(history=[]), data, Path(out), config, progress,
-                on_batch)
+    chains = None
+    if config.free_weight:
+        chains = FreeChains.start(config.free_chains, config.free_life, data.table,
+                                  lambda n: data.sample_windows(n, rng), rng)
+    state = _State(history=[], init=None if init is None else _init_record(init))
+    return _run(model, momenta, rng, state, data, Path(out), config, progress, on_batch, chains)
+
+
+def _init_record(init: Checkpoint) -> dict:
+    """What a fine-tuned checkpoint keeps of the one it started from."""
+    r = init.record or {}
+    return {k: r.get(k) for k in ("epochs", "config", "wall_time_s", "final_recon_error",
+                                  "takes", "windows", "init")}
 
 
 def with_gain_bounds(checkpoint: Checkpoint, data: TrainingData) -> Checkpoint:
@@ -347,13 +395,16 @@ def resume(data: TrainingData, out, epochs: int | None = None, progress: bool = 
     rng = torch.Generator()
     rng.set_state(ckpt.train_tensors["rng"].clone())
     state = _State(**saved["position"])
+    chains = None
+    if config.free_weight:
+        chains = FreeChains.from_tensors(ckpt.train_tensors)
     if state.epoch >= config.epochs:
         log.info("%s already finished %d epochs; nothing to do", out, state.epoch)
-    return _run(model, momenta, rng, state, data, out, config, progress, on_batch)
+    return _run(model, momenta, rng, state, data, out, config, progress, on_batch, chains)
 
 
 def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Path,
-         config: TrainConfig, progress, on_batch) -> Checkpoint:
+         config: TrainConfig, progress, on_batch, chains: FreeChains | None) -> Checkpoint:
     N = data.num_windows
     bs = config.batch_size
     n_batches = math.ceil(N / bs)
@@ -364,11 +415,20 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
     affect = [data.table.valence_index, data.table.arousal_index]
     weights = None if not config.balance_affect else zone_weights(
         data.z[data.current][:, affect], config.balance_affect)
+    free = None
+    if chains is not None:
+        envelope = Envelope.of(data.frames, data.current, data.spec)
+
+        def free(m):
+            return chains.penalty(m, envelope, config.free_steps, config.free_life, data.table,
+                                  lambda n: data.sample_windows(n, rng), rng)
 
     def checkpoint(complete: bool) -> Checkpoint:
         record = _record(data, config, state, n_batches, complete)
         tensors = {f"momentum.{n}": m for n, m in momenta.items()}
         tensors["rng"] = rng.get_state()
+        if chains is not None:
+            tensors.update(chains.tensors())
         return Checkpoint(model.config, model.tensors(), data.skeleton, data.spec, data.table,
                           neutral, record, {**meta, "position": state.to_dict()}, tensors,
                           GainBounds.of(model, contexts))
@@ -394,25 +454,33 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
                         past, v, z = data.batch(idx)
                         if config.rollout_steps:
                             past = _rolled_past(model, rng, past, idx, data, config)
-                        err = _step(model, params, momenta, rng, past, v, z, config, lr, mom,
-                                    affect)
+                        err, parts = _step(model, params, momenta, rng, past, v, z, config,
+                                           lr, mom, affect, free)
                     except _Diverged as e:
                         _recover(e, rollback, params, momenta, rng, state, bar)
                         rollback = _snapshot(params, momenta, rng, state)
                         mid_update = False
                         continue
                     state.err_sum += err
+                    for k, x in parts.items():
+                        state.free_sums[k] = state.free_sums.get(k, 0.0) + x
                     state.batch += 1
                     mid_update = False
                     bar.update(1)
                     if state.batch % 20 == 0 or state.batch == n_batches:
-                        bar.set_postfix(recon=f"{state.err_sum / state.batch:.4f}", lr=f"{lr:.2g}")
+                        bar.set_postfix(recon=f"{state.err_sum / state.batch:.4f}", lr=f"{lr:.2g}",
+                                        **{k: f"{x / state.batch:.3f}"
+                                           for k, x in state.free_sums.items()})
                     if on_batch is not None:
                         on_batch(state.epoch, state.batch, err)
                     if interrupt.requested:
                         raise KeyboardInterrupt
                 state.history.append(state.err_sum / n_batches)
+                if state.free_sums:
+                    state.free_history.append({k: x / n_batches
+                                               for k, x in state.free_sums.items()})
                 state.epoch, state.batch, state.err_sum = state.epoch + 1, 0, 0.0
+                state.free_sums = {}
                 state.wall_time_s = time.perf_counter() - start
                 checkpoint(state.epoch >= config.epochs).save(out)
     except KeyboardInterrupt:
@@ -471,7 +539,8 @@ MAX_RECOVERIES = 6
 def _snapshot(params, momenta, rng, state: _State):
     """What a divergence rolls back to: this epoch's start (or the resumed position)."""
     return ({n: p.detach().clone() for n, p in params.items()},
-            {n: m.clone() for n, m in momenta.items()}, rng.get_state(), state.batch, state.err_sum)
+            {n: m.clone() for n, m in momenta.items()}, rng.get_state(), state.batch, state.err_sum,
+            dict(state.free_sums))
 
 
 def _recover(e: "_Diverged", rollback, params, momenta, rng, state: _State, bar):
@@ -482,14 +551,14 @@ def _recover(e: "_Diverged", rollback, params, momenta, rng, state: _State, bar)
         raise TrainingDiverged(f"training diverged again in epoch {state.epoch + 1} ({e}) after "
                                f"{MAX_RECOVERIES} rollbacks; the last finished epoch stays saved. "
                                "Try a lower --lr") from None
-    saved_p, saved_m, rng_state, batch, err_sum = rollback
+    saved_p, saved_m, rng_state, batch, err_sum, free_sums = rollback
     with torch.no_grad():
         for n, p in params.items():
             p.copy_(saved_p[n])
             momenta[n].copy_(saved_m[n])
     rng.set_state(rng_state)
     bar.update(batch - state.batch)
-    state.batch, state.err_sum = batch, err_sum
+    state.batch, state.err_sum, state.free_sums = batch, err_sum, dict(free_sums)
     state.lr_scale *= 0.5
     state.recoveries.append(where)
     log.warning("training diverged in epoch %d batch %d (%s): rolled back to batch %d of that "
@@ -521,9 +590,11 @@ def _rolled_past(model: FCRBM, rng, past: torch.Tensor, idx: np.ndarray, data: T
 
 
 def _step(model: FCRBM, params, momenta, rng, past, v, z, config: TrainConfig, lr: float,
-          momentum: float, affect: list[int]) -> float:
-    """One CD-k minibatch update; returns the mean squared reconstruction error per feature.
-    ``affect``: the columns of z that hold valence and arousal (for ``affect_jitter``)."""
+          momentum: float, affect: list[int], free=None) -> tuple[float, dict]:
+    """One CD-k minibatch update; returns the mean squared reconstruction error per feature and
+    the free-running penalty's parts ({} without it). ``affect``: the columns of z that hold
+    valence and arousal (for ``affect_jitter``); ``free(model) -> (penalty, parts)``: the
+    free-running penalty (:mod:`walknet.freerun`), added times ``config.free_weight``."""
     if config.past_noise:
         past = past + config.past_noise * torch.randn(past.shape, generator=rng)
     if config.affect_jitter:
@@ -531,6 +602,10 @@ def _step(model: FCRBM, params, momenta, rng, past, v, z, config: TrainConfig, l
         noise = torch.rand((z.shape[0], len(affect)), generator=rng) * 2.0 - 1.0
         z[:, affect] += config.affect_jitter * noise
     loss, v_k = model.cd_loss(v, past, z, config.cd_k, rng)
+    parts = {}
+    if free is not None:
+        penalty, parts = free(model)
+        loss = loss + config.free_weight * penalty
     model.zero_grad(set_to_none=False)
     loss.backward()
     with torch.no_grad():
@@ -545,7 +620,7 @@ def _step(model: FCRBM, params, momenta, rng, past, v, z, config: TrainConfig, l
     # A reconstruction error this far above the data's unit variance means the chain has blown up.
     if not (err < 1e3) or not all(torch.isfinite(p).all() for p in params.values()):
         raise _Diverged(f"reconstruction error {err:.3g}" if err == err else "non-finite weights")
-    return err
+    return err, parts
 
 
 def _record(data: TrainingData, config: TrainConfig, state: _State, n_batches: int,
@@ -568,6 +643,9 @@ def _record(data: TrainingData, config: TrainConfig, state: _State, n_batches: i
         "lr_scale": state.lr_scale,
         "divergence_rollbacks": list(state.recoveries or []),
         "recon_error_per_epoch": [round(float(e), 6) for e in hist],
+        "free_penalty_per_epoch": [{k: round(float(x), 6) for k, x in e.items()}
+                                   for e in state.free_history],
+        "init": state.init,
         "torch": torch.__version__,
         "threads": config.threads,
         "machine": platform.machine(),

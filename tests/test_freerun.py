@@ -1,0 +1,158 @@
+"""The free-running penalty: persistent chains anywhere in the request box, penalised for leaving
+the data's feature ranges and for standing still, trained reproducibly and resumably."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from walknet.checkpoint import Checkpoint, CheckpointMismatch
+from walknet.descriptor import Descriptor
+from walknet.fcrbm import FCRBM, PARAMETER_NAMES
+from walknet.freerun import Envelope, FreeChains, request_box_descriptors
+from walknet.train import TrainConfig, resume, train
+
+from _model_helpers import synthetic_data, tiny_model_config, train_tiny
+
+torch.set_num_threads(1)
+
+
+def same_weights(a: Checkpoint, b: Checkpoint) -> bool:
+    return all(torch.equal(a.params[n], b.params[n]) for n in PARAMETER_NAMES)
+
+
+def envelope(data) -> Envelope:
+    return Envelope.of(data.frames, data.current, data.spec)
+
+
+def chains_for(data, count=8, life=300, seed=0):
+    rng = torch.Generator().manual_seed(seed)
+    return FreeChains.start(count, life, data.table, lambda n: data.sample_windows(n, rng),
+                            rng), rng
+
+
+def test_the_envelope_is_the_data_range_and_its_moving_body_joints():
+    data = synthetic_data()
+    env = envelope(data)
+    assert torch.equal(env.lo, torch.from_numpy(data.frames.min(0)))
+    assert torch.equal(env.hi, torch.from_numpy(data.frames.max(0)))
+    names = [data.spec.kept_columns[i] for i in env.lively.tolist()]
+    assert names and all(".rot_" in n and not n.startswith("root.") for n in names)
+    assert env.motion_floor > 0
+    assert torch.allclose(env.radians, torch.from_numpy(data.spec.std[env.lively.numpy()]).float())
+
+
+def test_request_box_descriptors_cover_the_whole_box_and_are_valid():
+    table = synthetic_data().table
+    z = request_box_descriptors(table, 400, torch.Generator().manual_seed(3))
+    d = [Descriptor.from_vector(row, table) for row in z]
+    v = np.array([x.valence for x in d])
+    a = np.array([x.arousal for x in d])
+    direction = np.array([x.direction for x in d])
+    assert v.min() >= 0 and v.max() <= 4 and (v < 1).any() and (v > 3).any()
+    assert a.min() >= 0 and a.max() <= 4 and (a < 1).any() and (a > 3).any()
+    assert direction.min() >= -1 and direction.max() <= 1 and (abs(direction) > 0.9).any()
+    sig = z[:, table.signature_slice]
+    assert np.allclose(sig.sum(1), 1) and (sig.max(1) == 1).any() and (sig.max(1) < 1).any()
+    again = request_box_descriptors(table, 400, torch.Generator().manual_seed(3))
+    assert np.array_equal(z, again)
+
+
+def test_a_model_driven_out_of_range_is_penalised_and_its_gradient_pulls_it_back():
+    data = synthetic_data()
+    env = envelope(data)
+    model = FCRBM(tiny_model_config(data), torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        model.a += 3.0 * (env.hi - env.lo)  # every feature far above the data
+    chains, rng = chains_for(data)
+    start = (chains.window.clone(), chains.z.clone(), chains.age.clone())
+    state = rng.get_state()
+    penalty, parts = chains.penalty(model, env, 4, 300, data.table,
+                                    lambda n: data.sample_windows(n, rng), rng)
+    assert parts["out"] > 1.0
+    penalty.backward()
+    with torch.no_grad():
+        for p in model.parameters():
+            p -= 1e-3 * p.grad
+    again = FreeChains(*(t.clone() for t in start))
+    rng.set_state(state)
+    lower, _ = again.penalty(model, env, 4, 300, data.table,
+                             lambda n: data.sample_windows(n, rng), rng)
+    assert float(lower.detach()) < float(penalty.detach())
+
+
+def test_a_figure_that_stands_still_is_penalised_as_still():
+    data = synthetic_data()
+    env = envelope(data)
+    model = FCRBM(tiny_model_config(data), random_init=False)  # predicts a constant frame
+    chains, rng = chains_for(data)
+    chains.window[:] = 0.0
+    _, parts = chains.penalty(model, env, 6, 300, data.table,
+                              lambda n: data.sample_windows(n, rng), rng)
+    assert parts["still"] == pytest.approx(1.0) and parts["out"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_chains_restart_from_recorded_windows_when_old_or_runaway():
+    data = synthetic_data()
+    env = envelope(data)
+    model = FCRBM(tiny_model_config(data), torch.Generator().manual_seed(0))
+    chains, rng = chains_for(data, count=3, life=10)
+    chains.age[:] = torch.tensor([10, 2, 2])
+    chains.window[2] = float("nan")
+    z_before = chains.z.clone()
+    penalty, _ = chains.penalty(model, env, 3, 10, data.table,
+                                lambda n: data.sample_windows(n, rng), rng)
+    assert torch.isfinite(penalty)
+    assert chains.age.tolist() == [3, 5, 3]
+    assert not torch.equal(chains.z[0], z_before[0]) and torch.equal(chains.z[1], z_before[1])
+    assert torch.isfinite(chains.window).all()
+
+
+def test_free_running_training_is_reproducible_recorded_and_changes_the_weights(tmp_path):
+    plain = train_tiny(tmp_path / "plain.safetensors", epochs=1, seed=4)
+    a = train_tiny(tmp_path / "a.safetensors", epochs=2, seed=4, free_weight=1.0, free_chains=4,
+                   free_steps=2, free_life=20)
+    b = train_tiny(tmp_path / "b.safetensors", epochs=2, seed=4, free_weight=1.0, free_chains=4,
+                   free_steps=2, free_life=20)
+    assert same_weights(a, b) and not same_weights(a, plain)
+    history = a.record["free_penalty_per_epoch"]
+    assert len(history) == 2 and set(history[0]) == {"out", "still"}
+    assert plain.record["free_penalty_per_epoch"] == []
+    for bad in (dict(free_weight=-1.0), dict(free_weight=float("nan")), dict(free_chains=0),
+                dict(free_steps=0), dict(free_life=0)):
+        with pytest.raises(ValueError, match="free_"):
+            TrainConfig(**bad)
+
+
+def test_interrupted_free_running_training_resumes_to_the_same_weights(tmp_path):
+    data = synthetic_data()
+    config = TrainConfig(epochs=2, batch_size=50, learning_rate=1e-2, seed=2, free_weight=0.5,
+                         free_chains=4, free_steps=2, free_life=15)
+    straight = train(data, tmp_path / "straight.safetensors", config, tiny_model_config(data),
+                     progress=False)
+
+    def stop(epoch, batch, err):
+        if (epoch, batch) == (1, 1):
+            raise KeyboardInterrupt
+
+    out = tmp_path / "stopped.safetensors"
+    with pytest.raises(KeyboardInterrupt):
+        train(data, out, config, tiny_model_config(data), progress=False, on_batch=stop)
+    assert "chains.window" in Checkpoint.load(out).train_tensors
+    resumed = resume(data, out, progress=False)
+    assert same_weights(resumed, straight)
+
+
+def test_fine_tuning_starts_from_the_checkpoint_and_records_it(tmp_path):
+    data = synthetic_data()
+    base = train_tiny(tmp_path / "base.safetensors", epochs=2, seed=1)
+    still = train(data, tmp_path / "still.safetensors",
+                  TrainConfig(epochs=1, batch_size=50, learning_rate=1e-12, seed=3), None,
+                  progress=False, init=base)
+    assert all(torch.allclose(still.params[n], base.params[n], atol=1e-6)
+               for n in PARAMETER_NAMES)
+    assert still.record["init"]["epochs"] == 2
+    assert still.record["init"]["config"] == base.record["config"]
+    with pytest.raises(CheckpointMismatch, match="architecture"):
+        train(data, tmp_path / "x.safetensors", TrainConfig(epochs=1),
+              tiny_model_config(data, n_hidden=12), progress=False, init=base)

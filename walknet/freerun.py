@@ -1,0 +1,165 @@
+"""Free-running chains: what the model does left to itself, anywhere a user may ask, as a
+training penalty.
+
+Contrastive divergence fits one frame given a recorded past under the descriptors the corpus
+has. The corpus labels valence and arousal 1-3 and holds only some combinations of affect,
+signature, function and direction, while a user asks for anything in the request box (valence
+and arousal in [0, 4], direction in [-1, 1], any signature and function mix). There, run on its
+own output for minutes, the model drifts out of the data's joint ranges or settles into a frozen
+pose: before this penalty, 1 of the 80 corners of even the labels' own range (valence and arousal
+1 and 3, direction +-1, each signature and function) stayed in range and moving for a minute.
+
+A few persistent chains, each under a random descriptor of the request box, run on the model's
+own output from one minibatch to the next, like persistent CD's fantasy particles, so they reach
+the places the model drifts to. Each minibatch differentiates a short segment from where the
+chains stand (the generator's own step: one Gibbs iteration, its hidden sample passed straight
+through, and a mean-field pass) and penalises
+
+- every feature beyond the range the training frames span (normalised units, a Huber hinge so a
+  far-gone chain pulls with a bounded gradient), and
+- frame-to-frame motion of the body rotations below the data's 5th percentile (a squared hinge
+  relative to it: 1 for a figure that stands still).
+
+It says nothing else about what the model should do there. A chain restarts from a random
+recorded window under a fresh descriptor after ``life`` frames, or at once if it runs away.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F_nn
+
+from walknet.descriptor import Descriptor, LabelTable
+
+# A chain this far out (normalised units) restarts instead of pulling: the generator re-seeds there.
+_RUNAWAY = 50.0
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """What the data spans, in normalised features.
+
+    lo, hi: (D,) each feature's minimum and maximum over the training frames.
+    lively: (L,) the features that are body-joint rotations (not the root's); radians: (L,)
+    their normalisation scale, radians per normalised unit.
+    motion_floor: the 5th percentile over the training windows of the mean over ``lively`` of
+    |x_t - x_{t-1}| in radians per frame. In radians, not normalised units, so that what counts
+    is the big joints' motion, as in the evaluation's liveliness: a figure whose limbs stand
+    still while a joint of tiny spread twitches is still.
+    """
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    lively: torch.Tensor
+    radians: torch.Tensor
+    motion_floor: float
+
+    @classmethod
+    def of(cls, frames: np.ndarray, current: np.ndarray, spec) -> "Envelope":
+        """frames (F, D) normalised by ``spec`` (a FeatureSpec), current (N,) window ends (each
+        has its previous frame in its own take)."""
+        lively = np.array([i for i, c in enumerate(spec.kept_columns)
+                           if c.endswith(("rot_x", "rot_y", "rot_z")) and not c.startswith("root.")],
+                          dtype=int)
+        if len(lively) == 0:
+            raise ValueError("no body-joint rotation among the features: nothing to keep moving")
+        radians = np.asarray(spec.std, dtype=np.float32)[lively]
+        step = (np.abs(frames[current][:, lively] - frames[current - 1][:, lively])
+                * radians).mean(axis=1)
+        return cls(torch.from_numpy(frames.min(0)), torch.from_numpy(frames.max(0)),
+                   torch.from_numpy(lively), torch.from_numpy(radians),
+                   float(np.percentile(step, 5)))
+
+
+def request_box_descriptors(table: LabelTable, n: int, rng: torch.Generator) -> np.ndarray:
+    """(n, K) descriptor vectors drawn over the whole request box: valence and arousal in [0, 4]
+    and direction in [-1, 1], each at one end of its range half the time and uniform over it
+    otherwise; signature and function each a pure one half the time, else a uniform random mix.
+
+    The ends are drawn that often because that is where the descriptor reaches furthest beyond
+    the data, and a user steering a figure holds them (full turn, the most intense mood):
+    uniform draws alone left the corners of the box rarely visited and unstable.
+    """
+    u = torch.rand((n, 3), generator=rng, dtype=torch.float64).numpy()
+    end = torch.rand((n, 3), generator=rng, dtype=torch.float64).numpy() < 0.5
+    u = np.where(end, np.round(u), u)
+
+    def weights(names):
+        pure = torch.rand((n,), generator=rng, dtype=torch.float64).numpy() < 0.5
+        pick = torch.randint(len(names), (n,), generator=rng).numpy()
+        mix = -np.log(torch.rand((n, len(names)), generator=rng, dtype=torch.float64).numpy()
+                      + 1e-12)  # exponentials: a normalised row is a uniform Dirichlet draw
+        w = np.where(pure[:, None], np.eye(len(names))[pick], mix / mix.sum(1, keepdims=True))
+        return [dict(zip(names, row.tolist())) for row in w]
+
+    sig, fun = weights(table.signatures), weights(table.functions)
+    return np.stack([Descriptor(direction=2 * u[i, 2] - 1, valence=4 * u[i, 0],
+                                arousal=4 * u[i, 1], signature=sig[i],
+                                function=fun[i]).to_vector(table) for i in range(n)])
+
+
+class FreeChains:
+    """``count`` persistent chains: windows (C, N, D), descriptors (C, K), ages (C,) in frames.
+
+    ``sample_window(n) -> (n, N, D)`` draws recorded windows to restart from (a TrainingData
+    method); all randomness comes from the trainer's generator, so a resumed run repeats it.
+    """
+
+    def __init__(self, window: torch.Tensor, z: torch.Tensor, age: torch.Tensor):
+        self.window, self.z, self.age = window, z, age
+
+    @classmethod
+    def start(cls, count: int, life: int, table: LabelTable, sample_window,
+              rng: torch.Generator) -> "FreeChains":
+        window = sample_window(count)
+        z = torch.from_numpy(request_box_descriptors(table, count, rng).astype(np.float32))
+        # Staggered ages, so the chains do not all restart in the same minibatch.
+        age = torch.randint(life, (count,), generator=rng)
+        return cls(window, z, age)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {"chains.window": self.window, "chains.z": self.z, "chains.age": self.age}
+
+    @classmethod
+    def from_tensors(cls, t: dict[str, torch.Tensor]) -> "FreeChains":
+        return cls(t["chains.window"].clone(), t["chains.z"].clone(), t["chains.age"].clone())
+
+    def _restart(self, which: torch.Tensor, table: LabelTable, sample_window, rng) -> None:
+        rows = torch.nonzero(which).flatten()
+        if len(rows) == 0:
+            return
+        self.window[rows] = sample_window(len(rows))
+        self.z[rows] = torch.from_numpy(
+            request_box_descriptors(table, len(rows), rng).astype(np.float32))
+        self.age[rows] = 0
+
+    def penalty(self, model, envelope: Envelope, steps: int, life: int, table: LabelTable,
+                sample_window, rng: torch.Generator) -> tuple[torch.Tensor, dict]:
+        """Advance every chain ``steps`` frames and return the differentiable penalty (range
+        term + stillness term, each a mean over chains) and its parts as floats."""
+        with torch.no_grad():
+            gone = ~torch.isfinite(self.window).all(-1).all(-1) | (
+                self.window.abs().amax((1, 2)) > _RUNAWAY)
+            self._restart((self.age >= life) | gone, table, sample_window, rng)
+        window = self.window
+        frames = []
+        for _ in range(steps):
+            c = model.conditioning(window, self.z)
+            ph = torch.sigmoid(model.hidden_input(window[:, -1], c))
+            sample = (torch.rand(ph.shape, generator=rng) < ph).to(ph.dtype)
+            h = ph + (sample - ph).detach()  # the generator's sample forward, mean-field backward
+            v = model.visible_mean(h, c)
+            x = model.visible_mean(torch.sigmoid(model.hidden_input(v, c)), c)
+            frames.append(x)
+            window = torch.cat([window[:, 1:], x[:, None]], dim=1)
+        X = torch.stack(frames, dim=1)                                   # (C, T, D)
+        excess = F_nn.relu(X - envelope.hi) + F_nn.relu(envelope.lo - X)
+        out = F_nn.huber_loss(excess, torch.zeros_like(excess), reduction="none").sum(-1).mean()
+        prev = torch.cat([self.window[:, -1:], X[:, :-1]], dim=1)
+        motion = ((X - prev)[..., envelope.lively].abs() * envelope.radians).mean(-1).mean(-1)
+        still = (F_nn.relu(envelope.motion_floor - motion) / envelope.motion_floor).pow(2).mean()
+        self.window = window.detach()
+        self.age += steps
+        return out + still, {"out": float(out.detach()), "still": float(still.detach())}

@@ -2,6 +2,8 @@
 the data's feature ranges and for standing still, trained reproducibly and resumably."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -22,7 +24,7 @@ def same_weights(a: Checkpoint, b: Checkpoint) -> bool:
 
 
 def envelope(data) -> Envelope:
-    return Envelope.of(data.frames, data.current, data.spec)
+    return Envelope.of(data.frames, data.spans(data.n_past + 6), data.spec)
 
 
 def chains_for(data, count=8, life=300, seed=0):
@@ -38,8 +40,27 @@ def test_the_envelope_is_the_data_range_and_its_moving_body_joints():
     assert torch.equal(env.hi, torch.from_numpy(data.frames.max(0)))
     names = [data.spec.kept_columns[i] for i in env.lively.tolist()]
     assert names and all(".rot_" in n and not n.startswith("root.") for n in names)
-    assert env.motion_floor > 0
+    assert env.span == data.n_past + 6 and env.live_floor > 0
     assert torch.allclose(env.radians, torch.from_numpy(data.spec.std[env.lively.numpy()]).float())
+
+
+def test_liveliness_spans_lie_within_one_take():
+    data = synthetic_data()
+    frames = data.frames.copy()
+    frames[:, 0] = np.arange(len(frames))  # each frame names its row
+    marked = dataclasses.replace(data, frames=frames)
+    length = data.n_past + 4
+    rows = marked.spans(length)[:, :, 0].astype(int)
+    assert (np.diff(rows, axis=1) == 1).all()
+    # A take's windows end from its n_past-th frame on: its first frame is n_past before the
+    # first window end of each run.
+    firsts = data.current[np.flatnonzero(np.diff(data.current, prepend=-10) != 1)]
+    starts = firsts - data.n_past
+    for r in rows:
+        assert r[0] >= starts[starts <= r[-1]].max()
+    assert len(rows) == len(data.current) - len(firsts) * (length - 1 - data.n_past)
+    with pytest.raises(ValueError, match="consecutive"):
+        data.spans(10_000)
 
 
 def test_request_box_descriptors_cover_the_whole_box_and_are_valid():

@@ -17,8 +17,8 @@ through, and a mean-field pass) and penalises
 
 - every feature beyond the range the training frames span (normalised units, a Huber hinge so a
   far-gone chain pulls with a bounded gradient), and
-- frame-to-frame motion of the body rotations below the data's 5th percentile (a squared hinge
-  relative to it: 1 for a figure that stands still).
+- liveliness (the body rotations' spread over the last past-and-segment frames) below the
+  data's 5th percentile (a squared hinge relative to it: 1 for a figure that stands still).
 
 It says nothing else about what the model should do there. A chain restarts from a random
 recorded window under a fresh descriptor after ``life`` frames, or at once if it runs away.
@@ -41,36 +41,45 @@ _RUNAWAY = 50.0
 class Envelope:
     """What the data spans, in normalised features.
 
-    lo, hi: (D,) each feature's minimum and maximum over the training frames.
+    lo, hi: (D,) each feature's minimum and maximum over the training frames (widened by a
+    margin).
     lively: (L,) the features that are body-joint rotations (not the root's); radians: (L,)
     their normalisation scale, radians per normalised unit.
-    motion_floor: the 5th percentile over the training windows of the mean over ``lively`` of
-    |x_t - x_{t-1}| in radians per frame. In radians, not normalised units, so that what counts
-    is the big joints' motion, as in the evaluation's liveliness: a figure whose limbs stand
-    still while a joint of tiny spread twitches is still.
+    span: frames over which liveliness is measured; live_floor: the 5th percentile, over
+    recorded spans of that many frames, of their liveliness.
+
+    Liveliness is the evaluation's (``walknet.evaluation.window_liveliness``) over a shorter
+    window: the mean over the body-joint rotations of their standard deviation over the span, in
+    radians. In radians, so that what counts is the big joints' motion; over a span, not frame
+    to frame, so that sampling jitter around a frozen pose does not pass for walking.
     """
 
     lo: torch.Tensor
     hi: torch.Tensor
     lively: torch.Tensor
     radians: torch.Tensor
-    motion_floor: float
+    span: int
+    live_floor: float
 
     @classmethod
-    def of(cls, frames: np.ndarray, current: np.ndarray, spec) -> "Envelope":
-        """frames (F, D) normalised by ``spec`` (a FeatureSpec), current (N,) window ends (each
-        has its previous frame in its own take)."""
+    def of(cls, frames: np.ndarray, spans: np.ndarray, spec, margin: float = 0.0) -> "Envelope":
+        """frames (F, D) normalised by ``spec`` (a FeatureSpec); spans (M, S, D) recorded runs of
+        S consecutive frames within a take; ``margin``: widen each feature's range by this
+        fraction of it on both sides."""
         lively = np.array([i for i, c in enumerate(spec.kept_columns)
                            if c.endswith(("rot_x", "rot_y", "rot_z")) and not c.startswith("root.")],
                           dtype=int)
         if len(lively) == 0:
             raise ValueError("no body-joint rotation among the features: nothing to keep moving")
+        if spans.ndim != 3 or len(spans) == 0 or spans.shape[1] < 2:
+            raise ValueError(f"spans must be (M, S >= 2, D) with M > 0, got {spans.shape}")
         radians = np.asarray(spec.std, dtype=np.float32)[lively]
-        step = (np.abs(frames[current][:, lively] - frames[current - 1][:, lively])
-                * radians).mean(axis=1)
-        return cls(torch.from_numpy(frames.min(0)), torch.from_numpy(frames.max(0)),
-                   torch.from_numpy(lively), torch.from_numpy(radians),
-                   float(np.percentile(step, 5)))
+        live = (spans[..., lively] * radians).std(axis=1).mean(axis=1)
+        lo, hi = frames.min(0), frames.max(0)
+        pad = margin * (hi - lo)
+        return cls(torch.from_numpy(lo - pad), torch.from_numpy(hi + pad),
+                   torch.from_numpy(lively), torch.from_numpy(radians), int(spans.shape[1]),
+                   float(np.percentile(live, 5)))
 
 
 def request_box_descriptors(table: LabelTable, n: int, rng: torch.Generator) -> np.ndarray:
@@ -157,9 +166,9 @@ class FreeChains:
         X = torch.stack(frames, dim=1)                                   # (C, T, D)
         excess = F_nn.relu(X - envelope.hi) + F_nn.relu(envelope.lo - X)
         out = F_nn.huber_loss(excess, torch.zeros_like(excess), reduction="none").sum(-1).mean()
-        prev = torch.cat([self.window[:, -1:], X[:, :-1]], dim=1)
-        motion = ((X - prev)[..., envelope.lively].abs() * envelope.radians).mean(-1).mean(-1)
-        still = (F_nn.relu(envelope.motion_floor - motion) / envelope.motion_floor).pow(2).mean()
+        recent = torch.cat([self.window, X], dim=1)[:, -envelope.span:, envelope.lively]
+        live = (recent * envelope.radians).std(dim=1).mean(-1)          # (C,)
+        still = (F_nn.relu(envelope.live_floor - live) / envelope.live_floor).pow(2).mean()
         self.window = window.detach()
         self.age += steps
         return out + still, {"out": float(out.detach()), "still": float(still.detach())}

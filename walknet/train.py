@@ -71,7 +71,8 @@ class TrainConfig:
     every minibatch's loss: ``free_chains`` persistent chains under random descriptors of the
     whole request box run on the model's own output, ``free_steps`` frames per minibatch, each
     restarting from a recorded window after ``free_life`` frames, and are penalised for leaving
-    the data's feature ranges and for standing still.
+    the data's feature ranges (widened by ``free_margin`` of each range on both sides, room for
+    a descriptor beyond the labels to exaggerate) and for standing still.
     """
 
     epochs: int = 3000
@@ -92,6 +93,7 @@ class TrainConfig:
     free_chains: int = 32
     free_steps: int = 6
     free_life: int = 300
+    free_margin: float = 0.0
     seed: int = 0
     threads: int = 1
 
@@ -123,8 +125,10 @@ class TrainConfig:
         if not (math.isfinite(self.rollout_fraction) and 0 < self.rollout_fraction <= 1):
             raise ValueError(f"TrainConfig.rollout_fraction must be in (0, 1], got "
                              f"{self.rollout_fraction!r}")
-        if not (math.isfinite(self.free_weight) and self.free_weight >= 0):
-            raise ValueError(f"TrainConfig.free_weight must be >= 0, got {self.free_weight!r}")
+        for name in ("free_weight", "free_margin"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {v!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -230,6 +234,15 @@ class TrainingData:
         """(n, n_past, D) recorded pasts of n windows drawn uniformly with ``rng``."""
         ends = self.current[torch.randint(len(self.current), (n,), generator=rng).numpy()]
         return torch.from_numpy(self.frames[ends[:, None] + np.arange(-self.n_past, 0)[None]])
+
+    def spans(self, length: int, limit: int = 20000) -> np.ndarray:
+        """(M, length, D) runs of ``length`` consecutive frames within one take, ending at up to
+        ``limit`` window ends spread evenly over the data."""
+        ends = self.current[self._runs[self.current] >= length - self.n_past]
+        if len(ends) == 0:
+            raise ValueError(f"no take holds {length} consecutive frames")
+        ends = ends[np.linspace(0, len(ends) - 1, min(limit, len(ends))).astype(int)]
+        return self.frames[ends[:, None] + np.arange(1 - length, 1)[None]]
 
     def fingerprint(self) -> str:
         """A hash of the record and of every frame, descriptor and window position, to refuse
@@ -417,7 +430,8 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
         data.z[data.current][:, affect], config.balance_affect)
     free = None
     if chains is not None:
-        envelope = Envelope.of(data.frames, data.current, data.spec)
+        envelope = Envelope.of(data.frames, data.spans(data.n_past + config.free_steps),
+                                data.spec, config.free_margin)
 
         def free(m):
             return chains.penalty(m, envelope, config.free_steps, config.free_life, data.table,

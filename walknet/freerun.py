@@ -33,6 +33,10 @@ import torch.nn.functional as F_nn
 
 from walknet.descriptor import Descriptor, LabelTable
 
+# How often request_box_descriptors puts a coordinate at an end of its range (and a mix at a pure
+# signature or function).
+_AT_END = 0.75
+
 # A chain this far out (normalised units) restarts instead of pulling: the generator re-seeds there.
 _RUNAWAY = 50.0
 
@@ -84,19 +88,20 @@ class Envelope:
 
 def request_box_descriptors(table: LabelTable, n: int, rng: torch.Generator) -> np.ndarray:
     """(n, K) descriptor vectors drawn over the whole request box: valence and arousal in [0, 4]
-    and direction in [-1, 1], each at one end of its range half the time and uniform over it
-    otherwise; signature and function each a pure one half the time, else a uniform random mix.
+    and direction in [-1, 1], each at one end of its range three times in four and uniform over
+    it otherwise; signature and function each a pure one three times in four, else a uniform
+    random mix.
 
     The ends are drawn that often because that is where the descriptor reaches furthest beyond
     the data, and a user steering a figure holds them (full turn, the most intense mood):
     uniform draws alone left the corners of the box rarely visited and unstable.
     """
     u = torch.rand((n, 3), generator=rng, dtype=torch.float64).numpy()
-    end = torch.rand((n, 3), generator=rng, dtype=torch.float64).numpy() < 0.5
+    end = torch.rand((n, 3), generator=rng, dtype=torch.float64).numpy() < _AT_END
     u = np.where(end, np.round(u), u)
 
     def weights(names):
-        pure = torch.rand((n,), generator=rng, dtype=torch.float64).numpy() < 0.5
+        pure = torch.rand((n,), generator=rng, dtype=torch.float64).numpy() < _AT_END
         pick = torch.randint(len(names), (n,), generator=rng).numpy()
         mix = -np.log(torch.rand((n, len(names)), generator=rng, dtype=torch.float64).numpy()
                       + 1e-12)  # exponentials: a normalised row is a uniform Dirichlet draw

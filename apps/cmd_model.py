@@ -207,7 +207,7 @@ def add_sampling_options(parser) -> None:
     parser.add_argument("--bound-gains", action="store_true",
                         help="hold the model's factor gains within the range the training "
                              "descriptors gave them (GeneratorConfig.bound_gains): beyond the "
-                             "training labels fewer runaway re-seeds, more frozen figures")
+                             "training contexts each gain stops at its trained extreme")
 
 
 def generator_config(args):

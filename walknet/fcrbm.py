@@ -232,8 +232,7 @@ class GainBounds(NamedTuple):
     Every gain is linear in z, so a descriptor beyond the training labels (valence or arousal 0 or
     4, or a combination no take has) drives some factors harder than training ever did; held
     within these bounds, a factor still follows the descriptor until it reaches the largest value
-    training gave it (``GeneratorConfig.bound_gains``, which gives the measured trade-off: fewer
-    runaways, more frozen figures).
+    training gave it (``GeneratorConfig.bound_gains``, whose docstring gives what that measured).
     """
 
     lo: Gains

@@ -51,8 +51,9 @@ class GeneratorConfig:
 
     n_gibbs:       sampled Gibbs iterations per frame before the final mean-field pass. 1 by
                    choice: more iterations only raise the one-step error on unseen takes (on the
-                   shipped model 0.42 at 0, 0.48 at 1, 0.50 at 100; corner rollouts alike at every
-                   setting, ``benchmarks/results/generation.txt``), and 1 is the fewest that
+                   shipped model 0.45 at 0, 0.51 at 1, 0.52 at 100), corner rollouts are stable
+                   at 6 of 8 corners from 1 to 30 iterations against 5 at 0, where one freezes
+                   (``benchmarks/results/generation.txt``), and 1 is the fewest that
                    still samples the hidden units, so that different seeds give different walks
                    and a crowd does not move in lockstep; each iteration costs two small matrix
                    products.
@@ -77,14 +78,15 @@ class GeneratorConfig:
                    (the checkpoint's :class:`walknet.fcrbm.GainBounds`; files without them are
                    unbounded). Inside the training contexts nothing changes; beyond them (valence
                    or arousal 0 or 4, combinations no take has) a factor follows the descriptor
-                   until it reaches its trained extreme. Off by default, because on the shipped
-                   model it trades runaways for frozen figures: over the 80 corners of the
-                   descriptor space, one minute each, re-seeds fall from 1,921 to 314 and the
-                   corners that re-seed from 79 to 30, but those that freeze rise from 2 to 45
-                   (mean liveliness 0.27 -> 0.08 rad); none stays within the data's ranges either
-                   way (walknet/data/LICENSE-checkpoint.md). A single agent whose gains are held
-                   steps in the factored form, not the collapsed one (held gains are not linear
-                   in z): about twice the time per frame.
+                   until it reaches its trained extreme. On the shipped model it only helps: 68
+                   instead of 62 of the 80 corners of the descriptor space stay stable for 10
+                   minutes, with no re-seed instead of 34, and the unseen calm corner lies between
+                   its neighbours in 3 of 5 features instead of 1. Off by default all the same:
+                   that was measured on the day the model was shipped, and the physics benchmarks
+                   and the viewer were run without it (on the model before, it traded runaways for
+                   frozen figures; walknet/data/LICENSE-checkpoint.md). A single agent whose gains
+                   are held steps in the factored form, not the collapsed one (held gains are not
+                   linear in z): about twice the time per frame.
     """
 
     n_gibbs: int = 1

@@ -6,8 +6,10 @@ has. The corpus labels valence and arousal 1-3 and holds only some combinations 
 signature, function and direction, while a user asks for anything in the request box (valence
 and arousal in [0, 4], direction in [-1, 1], any signature and function mix). There, run on its
 own output for minutes, the model drifts out of the data's joint ranges or settles into a frozen
-pose: before this penalty, 1 of the 80 corners of even the labels' own range (valence and arousal
-1 and 3, direction +-1, each signature and function) stayed in range and moving for a minute.
+pose: before this penalty, 0 of the 80 corners of the request box (valence and arousal 0 and 4,
+direction +-1, each signature and function) and 1 of the 80 corners of even the labels' own range
+(valence and arousal 1 and 3) stayed in range and moving for a minute; with it, the shipped model
+keeps 62 of the box's corners so for 10 minutes (walknet/data/LICENSE-checkpoint.md).
 
 A few persistent chains, each under a random descriptor of the request box, run on the model's
 own output from one minibatch to the next, like persistent CD's fantasy particles, so they reach
@@ -32,12 +34,14 @@ import torch
 import torch.nn.functional as F_nn
 
 from walknet.descriptor import Descriptor, LabelTable
+from walknet.evaluation import window_liveliness
 
 # How often request_box_descriptors puts a coordinate at an end of its range (and a mix at a pure
 # signature or function).
 _AT_END = 0.75
 
-# A chain this far out (normalised units) restarts instead of pulling: the generator re-seeds there.
+# A chain this far out (normalised units; recorded frames reach 16) restarts instead of pulling:
+# from there its gradient says little about the model near the data.
 _RUNAWAY = 50.0
 
 
@@ -78,7 +82,7 @@ class Envelope:
         if spans.ndim != 3 or len(spans) == 0 or spans.shape[1] < 2:
             raise ValueError(f"spans must be (M, S >= 2, D) with M > 0, got {spans.shape}")
         radians = np.asarray(spec.std, dtype=np.float32)[lively]
-        live = (spans[..., lively] * radians).std(axis=1).mean(axis=1)
+        live = window_liveliness(spans[..., lively] * radians)
         lo, hi = frames.min(0), frames.max(0)
         pad = margin * (hi - lo)
         return cls(torch.from_numpy(lo - pad), torch.from_numpy(hi + pad),
@@ -172,7 +176,10 @@ class FreeChains:
         excess = F_nn.relu(X - envelope.hi) + F_nn.relu(envelope.lo - X)
         out = F_nn.huber_loss(excess, torch.zeros_like(excess), reduction="none").sum(-1).mean()
         recent = torch.cat([self.window, X], dim=1)[:, -envelope.span:, envelope.lively]
-        live = (recent * envelope.radians).std(dim=1).mean(-1)          # (C,)
+        # window_liveliness in torch, to differentiate it. torch's std is the sample one, sqrt(18/17)
+        # = 1.03 times the population std the floor is measured with: kept, since the shipped
+        # file was trained with it.
+        live = (recent * envelope.radians).std(dim=1).mean(-1)   # (C,)
         still = (F_nn.relu(envelope.live_floor - live) / envelope.live_floor).pow(2).mean()
         self.window = window.detach()
         self.age += steps

@@ -7,7 +7,8 @@ from pathlib import Path
 from walknet.corpus import Corpus
 from walknet.fcrbm import FCRBMConfig
 from walknet.synthetic import make_walk
-from walknet.train import TrainConfig, TrainingData, train
+from walknet.checkpoint import Checkpoint
+from walknet.train import TrainConfig, TrainingData, resume, train
 
 # Bandai-style names, so the shipped labelling table labels them (walk/run, styles, signatures).
 TAKES = [
@@ -41,3 +42,24 @@ def train_tiny(out: Path, epochs: int = 3, seed: int = 0, data: TrainingData | N
     data = data or synthetic_data()
     config = TrainConfig(epochs=epochs, batch_size=50, learning_rate=1e-2, seed=seed, **train_kw)
     return train(data, out, config, tiny_model_config(data), progress=False)
+
+
+def stopped_and_resumed(tmp_path: Path, config: TrainConfig, at: tuple[int, int]):
+    """Train ``config`` on the synthetic data straight through, and again stopped by Ctrl-C after
+    batch at[1] of epoch at[0] (0-based) and resumed from the saved file. Returns (straight,
+    the checkpoint saved at the stop, resumed, its path)."""
+    import pytest
+
+    data = synthetic_data()
+    straight = train(data, tmp_path / "straight.safetensors", config, tiny_model_config(data),
+                     progress=False)
+
+    def stop(epoch, batch, err):
+        if (epoch, batch) == at:
+            raise KeyboardInterrupt
+
+    out = tmp_path / "stopped.safetensors"
+    with pytest.raises(KeyboardInterrupt):
+        train(data, out, config, tiny_model_config(data), progress=False, on_batch=stop)
+    saved = Checkpoint.load(out)
+    return straight, saved, resume(data, out, progress=False), out

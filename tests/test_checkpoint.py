@@ -19,7 +19,8 @@ from walknet.synthetic import make_walk
 from walknet.train import (TrainConfig, TrainingData, TrainingDiverged, epoch_order, resume, train,
                            zone_weights)
 
-from _model_helpers import TAKES, synthetic_data, tiny_model_config, train_tiny
+from _model_helpers import (TAKES, stopped_and_resumed, synthetic_data, tiny_model_config,
+                            train_tiny)
 
 torch.set_num_threads(1)
 
@@ -210,21 +211,10 @@ def test_rollout_training_is_reproducible_changes_the_weights_and_is_validated(t
 def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     data = synthetic_data()
     config = TrainConfig(epochs=3, batch_size=50, learning_rate=1e-2, seed=2)
-    straight = train(data, tmp_path / "straight.safetensors", config, tiny_model_config(data),
-                     progress=False)
-
-    def stop(epoch, batch, err):
-        if (epoch, batch) == (1, 2):
-            raise KeyboardInterrupt
-
-    out = tmp_path / "stopped.safetensors"
-    with pytest.raises(KeyboardInterrupt):
-        train(data, out, config, tiny_model_config(data), progress=False, on_batch=stop)
-    saved = Checkpoint.load(out)
+    straight, saved, resumed, out = stopped_and_resumed(tmp_path, config, at=(1, 2))
     assert saved.record["complete"] is False
     position = saved.train_state["position"]
     assert position["epoch"] == 1 and position["batch"] == 2
-    resumed = resume(data, out, progress=False)
     assert same_weights(resumed, straight)
     assert resumed.record["recon_error_per_epoch"] == pytest.approx(
         straight.record["recon_error_per_epoch"], abs=1e-12)

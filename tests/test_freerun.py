@@ -12,9 +12,9 @@ from walknet.checkpoint import Checkpoint, CheckpointMismatch
 from walknet.descriptor import Descriptor
 from walknet.fcrbm import FCRBM, PARAMETER_NAMES
 from walknet.freerun import Envelope, FreeChains, request_box_descriptors
-from walknet.train import TrainConfig, resume, train
+from walknet.train import TrainConfig, train
 
-from _model_helpers import synthetic_data, tiny_model_config, train_tiny
+from _model_helpers import stopped_and_resumed, synthetic_data, tiny_model_config, train_tiny
 
 torch.set_num_threads(1)
 
@@ -146,21 +146,10 @@ def test_free_running_training_is_reproducible_recorded_and_changes_the_weights(
 
 
 def test_interrupted_free_running_training_resumes_to_the_same_weights(tmp_path):
-    data = synthetic_data()
     config = TrainConfig(epochs=2, batch_size=50, learning_rate=1e-2, seed=2, free_weight=0.5,
                          free_chains=4, free_steps=2, free_life=15)
-    straight = train(data, tmp_path / "straight.safetensors", config, tiny_model_config(data),
-                     progress=False)
-
-    def stop(epoch, batch, err):
-        if (epoch, batch) == (1, 1):
-            raise KeyboardInterrupt
-
-    out = tmp_path / "stopped.safetensors"
-    with pytest.raises(KeyboardInterrupt):
-        train(data, out, config, tiny_model_config(data), progress=False, on_batch=stop)
-    assert "chains.window" in Checkpoint.load(out).train_tensors
-    resumed = resume(data, out, progress=False)
+    straight, saved, resumed, _ = stopped_and_resumed(tmp_path, config, at=(1, 1))
+    assert "chains.window" in saved.train_tensors
     assert same_weights(resumed, straight)
 
 

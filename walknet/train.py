@@ -18,6 +18,7 @@ import signal
 import threading
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -428,14 +429,13 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
     affect = [data.table.valence_index, data.table.arousal_index]
     weights = None if not config.balance_affect else zone_weights(
         data.z[data.current][:, affect], config.balance_affect)
-    free = None
+    free = None  # model -> (penalty, parts), the free-running penalty of this run
     if chains is not None:
         envelope = Envelope.of(data.frames, data.spans(data.n_past + config.free_steps),
                                 data.spec, config.free_margin)
-
-        def free(m):
-            return chains.penalty(m, envelope, config.free_steps, config.free_life, data.table,
-                                  lambda n: data.sample_windows(n, rng), rng)
+        free = partial(chains.penalty, envelope=envelope, steps=config.free_steps,
+                       life=config.free_life, table=data.table,
+                       sample_window=lambda n: data.sample_windows(n, rng), rng=rng)
 
     def checkpoint(complete: bool) -> Checkpoint:
         record = _record(data, config, state, n_batches, complete)

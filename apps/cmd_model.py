@@ -204,10 +204,10 @@ def add_sampling_options(parser) -> None:
     parser.add_argument("--foot-lock", action="store_true",
                         help="shift the root so a planted foot stays put (walknet.footlock): "
                              "less kinematic foot sliding, a jerkier root")
-    parser.add_argument("--bound-gains", action="store_true",
-                        help="hold the model's factor gains within the range the training "
-                             "descriptors gave them (GeneratorConfig.bound_gains): beyond the "
-                             "training contexts each gain stops at its trained extreme")
+    parser.add_argument("--unbounded-gains", action="store_true",
+                        help="let the model's factor gains follow the descriptor linearly beyond "
+                             "the range the training descriptors gave them (GeneratorConfig("
+                             "bound_gains=False); by default each stops at its trained extreme)")
 
 
 def generator_config(args):
@@ -217,7 +217,7 @@ def generator_config(args):
     if args.n_gibbs is not None and args.n_gibbs < 0:
         raise UserError(f"--n-gibbs must be >= 0, got {args.n_gibbs}")
     kw = {} if args.n_gibbs is None else {"n_gibbs": args.n_gibbs}
-    return GeneratorConfig(foot_lock=args.foot_lock, bound_gains=args.bound_gains, **kw)
+    return GeneratorConfig(foot_lock=args.foot_lock, bound_gains=not args.unbounded_gains, **kw)
 
 
 def requested_descriptor(args, table):

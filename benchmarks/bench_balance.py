@@ -293,7 +293,7 @@ class _Scripted:
 
 
 def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "balance",
-                  checkpoint: Path | None = None, bound_gains: bool = False) -> None:
+                  checkpoint: Path | None = None, bound_gains: bool = True) -> None:
     """``mode`` on a checkpoint's walks (see the module docstring)."""
     from walknet.bvh import Motion
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
@@ -362,8 +362,8 @@ def main(argv=None) -> int:
                     help="with --generated: the checkpoint (default the shipped one)")
     ap.add_argument("--foot-lock", action="store_true",
                     help="balance mode with the foot-lock reference repair")
-    ap.add_argument("--bound-gains", action="store_true",
-                    help="with --generated: GeneratorConfig(bound_gains=True)")
+    ap.add_argument("--unbounded-gains", action="store_true",
+                    help="with --generated: GeneratorConfig(bound_gains=False)")
     args = ap.parse_args(argv)
     global FOOT_LOCK
     FOOT_LOCK = args.foot_lock
@@ -375,7 +375,7 @@ def main(argv=None) -> int:
         ap.error(f"--hz takes comma-separated HZ or HZ/KP/KD, got {args.hz!r}")
     if args.generated:
         run_generated(args.seconds, args.stream, rates[0], args.mode, args.checkpoint,
-                      args.bound_gains)
+                      not args.unbounded_gains)
         return 0
     if args.table:
         run_table(args.table, args.push, rates[0])

@@ -127,14 +127,14 @@ def test_generate_records_and_can_turn_on_the_foot_lock(ckpt, tmp_path):
     assert not np.allclose(roots[True], roots[False])
 
 
-def test_generate_bounds_the_gains_when_asked_to(ckpt, tmp_path):
+def test_generate_bounds_the_gains_unless_asked_not_to(ckpt, tmp_path):
     docs = {}
-    for flag in ([], ["--bound-gains"]):
+    for flag in (["--unbounded-gains"], []):
         js = tmp_path / f"g{len(flag)}.json"
         assert main(["generate", "--checkpoint", str(ckpt), "--seconds", "1", "--valence", "4",
                      "--arousal", "0", "--out", str(tmp_path / "g.bvh"), "--json", str(js),
                      *flag]) == 0
-        docs[bool(flag)] = json.loads(js.read_text())
+        docs[not flag] = json.loads(js.read_text())
     assert docs[False]["generator"]["bound_gains"] is False
     assert docs[True]["generator"]["bound_gains"] is True
     assert docs[True]["root"] != docs[False]["root"]

@@ -240,16 +240,20 @@ def test_training_records_the_range_every_context_gain_took(ckpt):
 
 def test_a_descriptor_inside_the_training_contexts_walks_as_without_bounds(ckpt):
     bounded = Generator(ckpt, rng=3, config=GeneratorConfig(bound_gains=True))
-    free = Generator(ckpt, rng=3)
+    free = Generator(ckpt, rng=3, config=GeneratorConfig(bound_gains=False))
     for _ in range(20):
         a, b = bounded.step(Descriptor()), free.step(Descriptor())
         np.testing.assert_array_equal(a.rotations, b.rotations)
     assert bounded._batch.bounded.tolist() == [0]
 
 
+def test_gains_are_bounded_by_default():
+    assert GeneratorConfig().bound_gains is True
+
+
 def test_a_descriptor_beyond_the_training_labels_is_held_at_the_trained_range(ckpt):
     bounded = BatchGenerator(ckpt, 1, rng=3, config=GeneratorConfig(bound_gains=True))
-    free = BatchGenerator(ckpt, 1, rng=3)  # unbounded by default
+    free = BatchGenerator(ckpt, 1, rng=3, config=GeneratorConfig(bound_gains=False))
     for _ in range(20):
         a, b = bounded.step([BEYOND]), free.step([BEYOND])
     assert bounded.bounded[0] > 0 and free.bounded[0] == 0

@@ -78,15 +78,16 @@ class GeneratorConfig:
                    (the checkpoint's :class:`walknet.fcrbm.GainBounds`; files without them are
                    unbounded). Inside the training contexts nothing changes; beyond them (valence
                    or arousal 0 or 4, combinations no take has) a factor follows the descriptor
-                   until it reaches its trained extreme. On the shipped model it only helps: 68
+                   until it reaches its trained extreme, where a linear gain would drive it
+                   harder than any training window did. On by default: on the shipped model 68
                    instead of 62 of the 80 corners of the descriptor space stay stable for 10
                    minutes, with no re-seed instead of 34, and the unseen calm corner lies between
-                   its neighbours in 3 of 5 features instead of 1. Off by default all the same:
-                   that was measured on the day the model was shipped, and the physics benchmarks
-                   and the viewer were run without it (on the model before, it traded runaways for
-                   frozen figures; walknet/data/LICENSE-checkpoint.md). A single agent whose gains
-                   are held steps in the factored form, not the collapsed one (held gains are not
-                   linear in z): about twice the time per frame.
+                   its neighbours in 3 of 5 features instead of 1; every check inside the training
+                   contexts is the same (walknet/data/LICENSE-checkpoint.md, "Gain bounds"; on the
+                   model before the free-running fine-tuning it traded runaways for frozen
+                   figures). A single agent whose gains are held steps in the factored form, not
+                   the collapsed one (held gains are not linear in z): about twice the time per
+                   frame.
     """
 
     n_gibbs: int = 1
@@ -95,7 +96,7 @@ class GeneratorConfig:
     runaway_abs: float = 100.0
     foot_lock: bool = False
     lock: FootLockConfig = field(default_factory=FootLockConfig)
-    bound_gains: bool = False
+    bound_gains: bool = True
 
     def __post_init__(self):
         if not isinstance(self.n_gibbs, int) or isinstance(self.n_gibbs, bool) or self.n_gibbs < 0:

@@ -2,6 +2,7 @@
 80 random descriptors of the whole request box.
 
     python benchmarks/bench_stability.py CKPT [CKPT ...] [--minutes 1] [--data DIR] [--random 80]
+        [--unbounded-gains]
 
 For each checkpoint, ``walknet.evaluation.check_stability`` (the check ``walknet eval`` runs, with
 its thresholds) over two descriptor sets: the corners (direction +-1, valence and arousal 0 and 4,
@@ -9,7 +10,8 @@ each pure signature and function) and ``--random`` descriptors drawn over the re
 ``walknet.freerun.request_box_descriptors`` from a fixed seed that no training uses (12345), so a
 checkpoint trained with free-running chains is measured on descriptors its chains did not hold.
 A descriptor passes when it is never re-seeded, at most 1% of its 2 s windows are frozen and at
-most 1% of its frames leave the data's range by more than 10% of it.
+most 1% of its frames leave the data's range by more than 10% of it. The generator runs with
+its default settings (gains bounded), or with ``--unbounded-gains``.
 """
 from __future__ import annotations
 
@@ -29,12 +31,15 @@ from walknet.descriptor import Descriptor  # noqa: E402
 from walknet.evaluation import (DataRanges, StabilityConfig, check_stability,  # noqa: E402
                                 descriptor_corners)
 from walknet.freerun import request_box_descriptors  # noqa: E402
+from walknet.generator import GeneratorConfig  # noqa: E402
 
 RANDOM_SEED = 12345
 
 
-def measure(ck: Checkpoint, ranges: DataRanges, descriptors, minutes: float) -> dict:
-    check = check_stability(ck, ranges, StabilityConfig(minutes=minutes), corners=descriptors)
+def measure(ck: Checkpoint, ranges: DataRanges, descriptors, minutes: float,
+            config: GeneratorConfig) -> dict:
+    check = check_stability(ck, ranges, StabilityConfig(minutes=minutes), corners=descriptors,
+                            generator_config=config)
     rows = check.values["corners"]
     return {"stable": sum(r["passed"] for r in rows), "n": len(rows),
             "reseeds": sum(r["reseeds"] for r in rows),
@@ -49,14 +54,18 @@ def main() -> None:
     p.add_argument("--minutes", type=float, default=1.0)
     p.add_argument("--random", type=int, default=80)
     p.add_argument("--data", type=Path, default=root.parent / "shared" / "data" / "bandai")
+    p.add_argument("--unbounded-gains", action="store_true",
+                   help="GeneratorConfig(bound_gains=False) instead of the default")
     args = p.parse_args()
     torch.set_num_threads(1)
     # Re-seed warnings would flood the output; the table counts them.
     logging.getLogger("walknet.generator").setLevel(logging.ERROR)
+    config = GeneratorConfig(bound_gains=not args.unbounded_gains)
     cks = [Checkpoint.load(c) for c in args.checkpoints]
     corpus = Corpus.from_folder(args.data, skeleton=cks[0].skeleton.fingerprint())
     print(f"stability over {args.minutes:g} min per descriptor: the {len(descriptor_corners(cks[0].table))} "
-          f"corners, and {args.random} random descriptors of the request box (seed {RANDOM_SEED})")
+          f"corners, and {args.random} random descriptors of the request box (seed {RANDOM_SEED}); "
+          f"gains {'bounded' if config.bound_gains else 'unbounded'}")
     print(f"{'checkpoint':<44}{'set':<8}{'stable':>8}{'reseeds':>9}{'frozen':>8}{'out':>6}")
     ranges = {}
     for path, ck in zip(args.checkpoints, cks):
@@ -68,7 +77,7 @@ def main() -> None:
         sets = {"corners": descriptor_corners(ck.table),
                 "random": [Descriptor.from_vector(r, ck.table) for r in z]}
         for name, descriptors in sets.items():
-            m = measure(ck, ranges[key], descriptors, args.minutes)
+            m = measure(ck, ranges[key], descriptors, args.minutes, config)
             print(f"{str(path)[-44:]:<44}{name:<8}{m['stable']:>5}/{m['n']:<2}{m['reseeds']:>9}"
                   f"{m['frozen']:>8}{m['out']:>6}", flush=True)
     print("stable: descriptors that pass; reseeds: runaway recoveries in all; frozen / out: "

@@ -51,8 +51,9 @@ class GeneratorConfig:
 
     n_gibbs:       sampled Gibbs iterations per frame before the final mean-field pass. 1 by
                    choice: more iterations only raise the one-step error on unseen takes (on the
-                   shipped model 0.45 at 0, 0.51 at 1, 0.52 at 100), corner rollouts are stable
-                   at 6 of 8 corners from 1 to 30 iterations against 5 at 0, where one freezes
+                   shipped model 0.45 at 0, 0.51 at 1, 0.52 at 100), one-minute corner rollouts
+                   are stable at 7 of 8 corners with 1 to 5 iterations, 8 with 10 (twice the
+                   time per frame) and 5 at 0, where figures freeze
                    (``benchmarks/results/generation.txt``), and 1 is the fewest that
                    still samples the hidden units, so that different seeds give different walks
                    and a crowd does not move in lockstep; each iteration costs two small matrix

@@ -158,6 +158,20 @@ class FCRBM(nn.Module):
         """(B, H) hidden states or probabilities -> (B, D) mean of p(v | h)."""
         return c.a_hat + ((h @ self.Wh) * c.gW) @ self.Wv.T
 
+    def sampled_step(self, past: torch.Tensor, z: torch.Tensor, generator: torch.Generator,
+                     straight_through: bool = False) -> torch.Tensor:
+        """The generator's default step for training-side rollouts: past (B, N, D), z (B, K) ->
+        the next frame (B, D) after one Gibbs iteration with sampled hidden units and a mean-field
+        pass (``GeneratorConfig(n_gibbs=1)``; the generator itself runs a cached, faster form).
+        ``straight_through``: the sample forward, the probabilities' gradient backward."""
+        c = self.conditioning(past, z)
+        ph = torch.sigmoid(self.hidden_input(past[:, -1], c))
+        h = (torch.rand(ph.shape, generator=generator) < ph).to(ph.dtype)
+        if straight_through:
+            h = ph + (h - ph).detach()
+        v = self.visible_mean(h, c)
+        return self.visible_mean(torch.sigmoid(self.hidden_input(v, c)), c)
+
     def free_energy(self, v: torch.Tensor, c: Conditioning) -> torch.Tensor:
         """(B, D) -> (B,) free energy F(v) = 1/2 |v - a_hat|^2 - sum_j softplus(hidden input_j)."""
         return 0.5 * ((v - c.a_hat) ** 2).sum(-1) - F_nn.softplus(self.hidden_input(v, c)).sum(-1)

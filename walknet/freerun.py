@@ -164,12 +164,7 @@ class FreeChains:
         window = self.window
         frames = []
         for _ in range(steps):
-            c = model.conditioning(window, self.z)
-            ph = torch.sigmoid(model.hidden_input(window[:, -1], c))
-            sample = (torch.rand(ph.shape, generator=rng) < ph).to(ph.dtype)
-            h = ph + (sample - ph).detach()  # the generator's sample forward, mean-field backward
-            v = model.visible_mean(h, c)
-            x = model.visible_mean(torch.sigmoid(model.hidden_input(v, c)), c)
+            x = model.sampled_step(window, self.z, rng, straight_through=True)
             frames.append(x)
             window = torch.cat([window[:, 1:], x[:, None]], dim=1)
         X = torch.stack(frames, dim=1)                                   # (C, T, D)

@@ -233,8 +233,8 @@ class TrainingData:
 
     def sample_windows(self, n: int, rng: torch.Generator) -> torch.Tensor:
         """(n, n_past, D) recorded pasts of n windows drawn uniformly with ``rng``."""
-        ends = self.current[torch.randint(len(self.current), (n,), generator=rng).numpy()]
-        return torch.from_numpy(self.frames[ends[:, None] + np.arange(-self.n_past, 0)[None]])
+        idx = torch.randint(len(self.current), (n,), generator=rng).numpy()
+        return self.batch(idx)[0].reshape(n, self.n_past, -1)
 
     def spans(self, length: int, limit: int = 20000) -> np.ndarray:
         """(M, length, D) runs of ``length`` consecutive frames within one take, ending at up to
@@ -593,11 +593,7 @@ def _rolled_past(model: FCRBM, rng, past: torch.Tensor, idx: np.ndarray, data: T
         return past
     seq = seq[rows]   # advanced indexing: a copy, free to overwrite
     for s in range(r):
-        c = model.conditioning(seq[:, s:s + N], z[rows, s])
-        ph = torch.sigmoid(model.hidden_input(seq[:, s + N - 1], c))
-        h = (torch.rand(ph.shape, generator=rng) < ph).to(seq.dtype)
-        v = model.visible_mean(h, c)
-        seq[:, s + N] = model.visible_mean(torch.sigmoid(model.hidden_input(v, c)), c)
+        seq[:, s + N] = model.sampled_step(seq[:, s:s + N], z[rows, s], rng)
     past = past.clone()
     past[rows] = seq[:, r:].reshape(len(rows), -1)
     return past

@@ -700,7 +700,8 @@ class BalanceTracking:
         return self.repair if self._reference is not None else None
 
     def _motion_reference(self):
-        """The whole reference Motion, placed as the tracker places it (None for a stream)."""
+        """The whole reference Motion, placed and anchored as the tracker does it (None for a
+        stream)."""
         from physics.frames import motion_to_qpos
 
         motion = getattr(self.tracker.reference, "motion", None)
@@ -708,6 +709,7 @@ class BalanceTracking:
             return None
         qpos = motion_to_qpos(self.tracker.layout, motion.rotations, motion.translations,
                               self.tracker.height_offset)
+        qpos[:, :3] += self.tracker.anchor_offsets     # the tracker's stance anchoring
         return MotionReference(self.tracker.model, qpos, self.tracker.config.fps, self.feet,
                                self.repair)
 

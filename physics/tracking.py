@@ -66,7 +66,9 @@ from typing import Callable, Protocol
 import mujoco
 import numpy as np
 
-from physics.frames import motion_to_qpos, pose_to_qpos, qpos_to_motion, qpos_to_pose
+from physics.anchor import AnchorConfig, StanceAnchor
+from physics.frames import (motion_to_qpos, pose_to_qpos, qpos_to_motion, qpos_to_pose,
+                           vec_from_mj)
 from physics.mjcf import ASSIST_DOFS, Humanoid, HumanoidConfig, build_humanoid, load_humanoid
 from physics.repair import RepairConfig, SwingClearance
 from walknet.bvh import Motion, Pose, Skeleton
@@ -117,6 +119,17 @@ class TrackerConfig:
     place_on_floor: lift/lower the reference so its feet stand on the floor.
     balance, repair: the "balance" mode's BalanceConfig and RepairConfig (None: defaults); the
                    repair's thresholds also shape the swing-clearance repair of pd and assist.
+    anchor_stance: move the reference, frame by frame, so that the foot it stands on neither
+                   slides nor hovers (:mod:`physics.anchor`); the offsets are reported as
+                   ``TrackResult.anchor`` and the metrics compare with the reference so moved.
+                   None (default): on in the "balance" mode, off in "pd" and "assist" (the
+                   baselines follow the input as given). Decided when the tracker is built.
+                   Why: on the 26 generated walks of ``bench_balance.py --generated`` (20 s)
+                   the balance mode fell 273 times instead of 324 (3 walks without a fall
+                   instead of 1), and on the 22 recorded walks from three start frames each
+                   (``bench_balance_settings.py``) 44 of 66 runs went without a fall instead of
+                   40, 26 falls instead of 36.
+    anchor:        the anchoring's :class:`~physics.anchor.AnchorConfig` (None: defaults).
     swing_clearance: in the "pd" and "assist" modes, a target pose's swing foot moving faster
                    than RepairConfig.clear_speed keeps at least this many metres under its lowest
                    point (:class:`physics.repair.SwingClearance`: the leg lifts it by inverse
@@ -146,6 +159,8 @@ class TrackerConfig:
     swing_clearance: float = 0.032
     balance: "BalanceConfig | None" = None
     repair: "RepairConfig | None" = None
+    anchor_stance: bool | None = None
+    anchor: AnchorConfig | None = None
 
     def validated(self) -> "TrackerConfig":
         if self.mode not in CONTROLLERS:
@@ -167,6 +182,12 @@ class TrackerConfig:
                 if v is not None and not isinstance(v, cls):
                     raise ValueError(f"TrackerConfig.{name} must be a {cls.__name__} or None, "
                                      f"got {type(v).__name__}")
+        if self.anchor_stance not in (None, True, False):
+            raise ValueError("TrackerConfig.anchor_stance must be None, True or False, got "
+                             f"{self.anchor_stance!r}")
+        if self.anchor is not None and not isinstance(self.anchor, AnchorConfig):
+            raise ValueError("TrackerConfig.anchor must be an AnchorConfig or None, got "
+                             f"{type(self.anchor).__name__}")
         if self.substeps is not None and (int(self.substeps) != self.substeps or self.substeps < 1):
             raise ValueError("TrackerConfig.substeps must be a positive integer, "
                              f"got {self.substeps}")
@@ -397,8 +418,11 @@ class TrackResult:
     """A finished tracking run, the reference and the simulation frame for frame.
 
     kinematic: the reference as given, at the control rate; placed: as tracked (after floor
-    placement); physics: the simulated poses (floor at y = 0). assist_force / assist_torque:
-    (T-1,) mean |assist force| (N) and |torque| (N m) per frame, zeros outside assist mode.
+    placement and stance anchoring); physics: the simulated poses (floor at y = 0).
+    assist_force / assist_torque: (T-1,) mean |assist force| (N) and |torque| (N m) per frame,
+    zeros outside assist mode. anchor: (T, 3) the stance anchoring's offsets of the root, metres
+    in the library's world (Y up; zeros when it is off): placed = kinematic + floor placement +
+    anchor, so ``anchor`` is how far the reference as given was from what its feet can reach.
     """
 
     kinematic: Motion
@@ -417,6 +441,7 @@ class TrackResult:
     substeps: int
     timestep: float
     swing_lift: np.ndarray
+    anchor: np.ndarray | None = None
 
     @property
     def realtime_factor(self) -> float:
@@ -478,6 +503,10 @@ class Tracker:
             sides.setdefault(body.side, []).append(int(g))
         self._foot_groups = list(sides.values())
         self._site_ids = self.humanoid.site_ids[self.humanoid.site_ids >= 0]
+        # The topmost joint of the skeleton the body hangs from (a carrier, else the body root):
+        # floor placement and anchoring move it.
+        self._top = self.skeleton.index(self.layout.carriers[0] if self.layout.carriers
+                                        else self.layout.root)
         self.mode = self.config.mode
         self.controller: Controller = CONTROLLERS[self.mode](self)
 
@@ -510,6 +539,22 @@ class Tracker:
         q0[2] += self.height_offset
         if self._targets is not None:
             self._targets[:, 2] += self.height_offset
+        anchoring = self.config.anchor_stance
+        if anchoring is None:
+            anchoring = self.mode == "balance"
+        self._anchor = (StanceAnchor(self.model, self.layout.sole_geoms, self.config.anchor)
+                        if anchoring else None)
+        self._anchor_offsets: list[np.ndarray] = []     # a live stream's, frame by frame
+        self._anchored: tuple[int, np.ndarray] | None = None
+        if self._anchor is not None:
+            if self._targets is not None:
+                self._targets, self._motion_offsets = self._anchor.anchor_all(self._targets,
+                                                                              self.config.fps)
+                q0 = self._targets[0].copy()
+            else:
+                q0 = self._anchor(q0, self.config.fps)
+                self._anchor_offsets.append(self._anchor.offset.copy())
+                self._anchored = (0, q0.copy())
         self._q_ref, self._template = q0, first
         # The first frame's velocity needs the second frame; it is kept for the first step.
         self._pending: Pose | None = None
@@ -557,7 +602,13 @@ class Tracker:
 
     def current_pose(self) -> Pose:
         """The simulated pose now (library convention, floor at y = 0)."""
-        return qpos_to_pose(self.layout, self.data.qpos, self._template)
+        template = self._template
+        if self._anchor is not None:
+            # Joints above the body root (Bandai's joint_Root) come from the template: moved
+            # with the anchoring, they stay with the body instead of on the path as given.
+            template = Pose(template.skeleton, template.rotations, template.translations.copy())
+            template.translations[self._top] += vec_from_mj(self._anchor_offset_at(self.frame))
+        return qpos_to_pose(self.layout, self.data.qpos, template)
 
     def step(self) -> Pose:
         """Advance one control frame toward the next reference pose; the simulated pose.
@@ -643,16 +694,18 @@ class Tracker:
                 bar.update(1)
         fps = self.config.fps
         kinematic = Motion.from_poses(kin, fps, "reference")
-        # The simulated poses in one conversion; the reference frames give what the model does
-        # not simulate, as current_pose's template does.
-        rotations, translations = qpos_to_motion(self.layout, np.array(sim),
-                                                 kinematic.rotations, kinematic.translations)
-        physics = Motion(kinematic.skeleton, rotations, translations, fps,
-                         f"physics ({self.mode})")
         placed = Motion(kinematic.skeleton, kinematic.rotations.copy(),
                         kinematic.translations.copy(), fps, "reference (placed)")
-        top = self.layout.carriers[0] if self.layout.carriers else self.layout.root
-        placed.translations[:, self.skeleton.index(top), 1] += self.height_offset
+        placed.translations[:, self._top, 1] += self.height_offset
+        anchor = vec_from_mj(self.anchor_offsets[:len(sim)])
+        placed.translations[:, self._top] += anchor
+        # The simulated poses in one conversion; the reference frames as tracked give what the
+        # model does not simulate (the joints above the body root among them: taken as given,
+        # they would stay on the unanchored path and count in the MPJPE).
+        rotations, translations = qpos_to_motion(self.layout, np.array(sim),
+                                                 placed.rotations, placed.translations)
+        physics = Motion(kinematic.skeleton, rotations, translations, fps,
+                         f"physics ({self.mode})")
         return TrackResult(
             kinematic=kinematic, physics=physics,
             placed=placed, mode=self.mode, falls=self.falls, fall_times=list(self.fall_times),
@@ -660,7 +713,8 @@ class Tracker:
             duration_s=(len(sim) - 1) / fps, wall_s=self.wall_s, height_offset=self.height_offset,
             assist_force=np.array(self.assist_forces), assist_torque=np.array(self.assist_torques),
             feedforward=self.config.feedforward, substeps=self.substeps,
-            timestep=float(self.model.opt.timestep), swing_lift=np.array(self.swing_lifts))
+            timestep=float(self.model.opt.timestep), swing_lift=np.array(self.swing_lifts),
+            anchor=anchor)
 
     def stance_points(self, d: mujoco.MjData) -> list[tuple[int, np.ndarray]]:
         """(body id, world point on the floor) for each foot whose sole is within
@@ -700,10 +754,35 @@ class Tracker:
         return pose
 
     def _target_qpos(self, pose: Pose, index: int) -> np.ndarray:
-        """The qpos of reference frame ``index`` (``pose``), placed on the floor."""
+        """The qpos of reference frame ``index`` (``pose``), placed on the floor and anchored
+        to its stance (a live stream's frames are asked for in order, the newest again at the
+        first step)."""
         if self._targets is not None:
             return self._targets[index].copy()
-        return pose_to_qpos(self.layout, pose, self.height_offset)
+        q = pose_to_qpos(self.layout, pose, self.height_offset)
+        if self._anchor is None:
+            return q
+        if self._anchored is not None and self._anchored[0] == index:
+            return self._anchored[1].copy()
+        q = self._anchor(q, self.config.fps)
+        self._anchor_offsets.append(self._anchor.offset.copy())
+        self._anchored = (index, q.copy())
+        return q
+
+    def _anchor_offset_at(self, index: int) -> np.ndarray:
+        offsets = self._motion_offsets if self._targets is not None else self._anchor_offsets
+        return offsets[min(index, len(offsets) - 1)]
+
+    @property
+    def anchor_offsets(self) -> np.ndarray:
+        """(T, 3) metres the stance anchoring added to each reference frame's root so far
+        (MuJoCo's world, z up; zeros when anchoring is off)."""
+        if self._anchor is None:
+            n = len(self._targets) if self._targets is not None else self._consumed
+            return np.zeros((n, 3))
+        if self._targets is not None:
+            return self._motion_offsets
+        return np.array(self._anchor_offsets)
 
     def _check_pose(self, pose: Pose) -> None:
         if not (np.all(np.isfinite(pose.rotations)) and np.all(np.isfinite(pose.translations))):

@@ -81,6 +81,9 @@ def register(subparsers) -> None:
                    help="with --balance: keep the reference's centre of mass as it is, not "
                         "moved so its centre of pressure lies under the feet "
                         "(RepairConfig.com_shift)")
+    t.add_argument("--no-anchor", action="store_true",
+                   help="with --balance: follow the reference's path as given, not moved so its "
+                        "standing foot neither slides nor hovers (TrackerConfig.anchor_stance)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = t.add_argument_group("live generator (--generate, same descriptor flags as generate)")
     g.add_argument("--generate", action="store_true", help="track a live walknet Generator")
@@ -186,7 +189,7 @@ def run_track(args) -> int:
         raise UserError("nothing to write: give --json and/or --out")
     if args.assist and args.balance:
         raise UserError("give --assist or --balance, not both")
-    for flag in ("no_plant_feet", "no_com_shift"):
+    for flag in ("no_plant_feet", "no_com_shift", "no_anchor"):
         if getattr(args, flag) and not args.balance:
             raise UserError(f"--{flag.replace('_', '-')} is a balance-mode repair: give "
                             "--balance")
@@ -195,7 +198,8 @@ def run_track(args) -> int:
                            swing_clearance=TrackerConfig.swing_clearance
                            if args.swing_clearance is None else args.swing_clearance,
                            repair=RepairConfig(plant_feet=not args.no_plant_feet,
-                                               com_shift=not args.no_com_shift))
+                                               com_shift=not args.no_com_shift),
+                           anchor_stance=False if args.no_anchor else None)
     source, reference, skeleton, shape = _reference(args)
     model = _model(args, skeleton, shape)
     t0 = time.perf_counter()
@@ -296,7 +300,8 @@ def track_report(result, tracker, source: str = "", model: str = "",
 
     Both metric sets are physics.metrics.motion_metrics on joint centres, floor y = 0: the
     kinematic input as given, the simulation as it ran. ``mpjpe_cm`` compares the simulation
-    with the reference as tracked (lifted by ``height_offset_cm``).
+    with the reference as tracked (lifted by ``height_offset_cm`` and, where ``anchored``, moved
+    by the stance anchoring: ``path_repair`` says how far, see physics.metrics.path_repair).
     """
     import numpy as np
 
@@ -340,6 +345,8 @@ def track_report(result, tracker, source: str = "", model: str = "",
         "realtime_factor": result.realtime_factor,
         "realtime_factor_total": (duration / total_wall_s) if total_wall_s else None,
         "height_offset_cm": 100.0 * result.height_offset,
+        "anchored": tracker.anchored,
+        "path_repair": metrics.path_repair(result.anchor, fps),
         "body_mass_kg": mass,
         "kinematic": kin,
         "physics": phys,

@@ -14,9 +14,11 @@ With ``--table TAKE ...`` it instead tracks each take whole in the three modes (
 limit, so that the machine's load cannot change who falls) and prints the
 comparison the balance issue asks for: survival (time to the first fall) and falls (``drift``:
 how many of them were path drift, the figure upright but 0.5 m off the reference's path), MPJPE,
-foot sliding of the kinematic input and of the physics output, penetration, assist share and
-real-time factor, plus a push test (``--push N``: N newtons for 0.2 s on the pelvis from the
-side and from behind, 1 s into the take).
+foot sliding of the kinematic input and of the physics output, penetration, assist share,
+real-time factor and the stance anchoring's path repair (``path``: cm/s by which the
+reference's path was moved so that its standing foot neither slides nor hovers,
+physics/anchor.py; balance mode only), plus a push test (``--push N``: N newtons for 0.2 s on
+the pelvis from the side and from behind, 1 s into the take).
 
 With ``--generated`` it tracks walks of the shipped checkpoint
 (``walknet/data/default.safetensors``, or ``--checkpoint``) in balance mode (``--mode`` picks
@@ -161,6 +163,7 @@ def table_row(result, tracker) -> dict:
         "assist": metrics.assist_share(result.assist_force if len(result.assist_force) else [0.0],
                                        tracker.humanoid.total_mass),
         "rtf": result.realtime_factor, "duration_s": result.duration_s,
+        "path_cm_s": metrics.path_repair(result.anchor, 30.0)["speed_cm_s"],
     }
 
 
@@ -193,7 +196,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
     header = (f"{'take':44s} {'mode':8s} {'survival':>9s} {'falls':>5s} {'drift':>5s} "
               f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
-              f"{'assist':>6s} {'RT x':>5s}")
+              f"{'assist':>6s} {'RT x':>5s} {'path':>5s}")
     print(header)
     rows = {mode: [] for mode in MODES}
     pushes = {mode: [] for mode in MODES}
@@ -209,8 +212,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
                   f" {r['falls']:5d} {r['drift']:5d} {r['mpjpe_cm']:6.1f}c "
                   f"{r['slide_kin']:9.1f} "
                   f"{r['slide_phys']:10.1f} {r['slide_phys'] / r['slide_kin']:6.2f} "
-                  f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}",
-                  flush=True)
+                  f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}"
+                  f" {r['path_cm_s']:5.1f}", flush=True)
         if push > 0:
             directions = push_directions(motion)
             for mode in MODES:
@@ -310,7 +313,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
     print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'drift':>5s} {'MPJPE':>7s} "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
-          f"{'RT x':>5s} {'reseeds':>7s}")
+          f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s}")
     totals = []
     for name, descs in generated_cases(seconds):
         gen.reset()
@@ -330,7 +333,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
               f"{r['slide_phys']:10.1f} "
               f"{r['slide_phys'] / max(r['slide_kin'], 1e-9):6.2f} {r['pen_cm']:5.2f} "
               f"{r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f} "
-              f"{gen.reseeds - reseeds:7d}", flush=True)
+              f"{gen.reseeds - reseeds:7d} {r['path_cm_s']:5.1f}", flush=True)
     whole = sum(r["falls"] == 0 for r in totals)
     print(f"{whole} of {len(totals)} walks tracked to the end without a fall "
           f"({sum(r['drift'] for r in totals)} of {sum(r['falls'] for r in totals)} falls path "

@@ -321,6 +321,26 @@ def motion_metrics(positions, skeleton: Skeleton, fps: float, floor: float = 0.0
 # Tracking metrics
 
 
+def path_repair(anchor, fps: float) -> dict:
+    """How far a tracker's stance anchoring moved the reference (physics.anchor).
+
+    anchor: (T, 3) offsets of the root, metres, Y up (``TrackResult.anchor``). Returns
+    ``speed_cm_s``, the mean floor-plane speed of the offset (how much faster than its steps
+    the reference travelled, or slid), ``max_cm``, the largest floor-plane offset, and
+    ``vertical_mean_cm``, the mean vertical one (negative: the reference hovered).
+    """
+    a = np.asarray(anchor, dtype=float)
+    if a.ndim != 2 or a.shape[1] != 3 or len(a) < 1:
+        raise ValueError(f"anchor must be (T >= 1, 3) offsets, got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError("anchor offsets contain NaN or infinite values")
+    plane = a[:, [0, 2]]
+    step = np.linalg.norm(np.diff(plane, axis=0), axis=1)
+    return {"speed_cm_s": float(100.0 * step.mean() * _positive(fps, "fps")) if len(step) else 0.0,
+            "max_cm": float(100.0 * np.linalg.norm(plane, axis=1).max(initial=0.0)),
+            "vertical_mean_cm": float(100.0 * a[:, 1].mean())}
+
+
 def mpjpe_cm(positions, reference) -> float:
     """Global mean per-joint position error in cm: the mean Euclidean distance between matching
     points, over frames and points, with no alignment (a tracker that drifts is penalised).

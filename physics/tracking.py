@@ -769,6 +769,11 @@ class Tracker:
         self._anchored = (index, q.copy())
         return q
 
+    @property
+    def anchored(self) -> bool:
+        """Whether this tracker anchors its reference to the stance (TrackerConfig.anchor_stance)."""
+        return self._anchor is not None
+
     def _anchor_offset_at(self, index: int) -> np.ndarray:
         offsets = self._motion_offsets if self._targets is not None else self._anchor_offsets
         return offsets[min(index, len(offsets) - 1)]

@@ -71,6 +71,15 @@ def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(t
     assert doc["repair"]["plant_feet"] is False and doc["repair"]["com_shift"] is True
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-com-shift"], tmp_path, capsys)
     assert doc["repair"]["com_shift"] is False and doc["repair"]["plant_feet"] is True
+    assert doc["anchored"] is True and doc["path_repair"]["max_cm"] >= 0.0
+    doc = run_json([str(take), "--balance", "--seconds", "1", "--no-anchor"], tmp_path, capsys)
+    assert doc["anchored"] is False and doc["path_repair"]["max_cm"] == 0.0
+
+
+def test_pd_and_assist_follow_the_path_as_given(take, tmp_path, capsys):
+    doc = run_json([str(take), "--assist", "--seconds", "1"], tmp_path, capsys)
+    assert doc["anchored"] is False
+    assert doc["path_repair"] == {"speed_cm_s": 0.0, "max_cm": 0.0, "vertical_mean_cm": 0.0}
 
 
 def test_track_a_live_generator(tmp_path, capsys):
@@ -102,6 +111,7 @@ def test_track_a_live_generator(tmp_path, capsys):
     (["WALK", "--json", "x.json", "--swing-clearance", "-1"], "swing_clearance must be >= 0"),
     (["WALK", "--json", "x.json", "--no-plant-feet"], "give --balance"),
     (["WALK", "--json", "x.json", "--no-com-shift"], "give --balance"),
+    (["WALK", "--json", "x.json", "--no-anchor"], "give --balance"),
 ])
 def test_track_refuses_bad_requests_in_one_line(take, tmp_path, capsys, args, message):
     args = [str(take) if a == "WALK" else str(tmp_path / a) if a.endswith((".json", ".xml", ".bvh"))

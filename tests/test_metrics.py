@@ -339,3 +339,18 @@ def test_the_recorded_moda_walk_slides_little(shared_data):
     r = motion_metrics(m30.world_positions(), sk, m30.fps)
     assert r.foot_slide_cm_s < 15.0
     assert r.skate_ratio < 0.05
+
+
+def test_path_repair_measures_how_fast_and_far_the_anchoring_moved_the_reference():
+    from physics.metrics import path_repair
+
+    t = np.arange(31)[:, None] / 30.0
+    anchor = np.hstack([-0.3 * t, np.full_like(t, -0.02), 0.4 * t])   # 0.5 m/s in the floor plane
+    got = path_repair(anchor, 30.0)
+    assert got["speed_cm_s"] == pytest.approx(50.0)
+    assert got["max_cm"] == pytest.approx(50.0)
+    assert got["vertical_mean_cm"] == pytest.approx(-2.0)
+    with pytest.raises(ValueError, match="anchor"):
+        path_repair(np.zeros((5, 2)), 30.0)
+    with pytest.raises(ValueError, match="NaN"):
+        path_repair(np.full((5, 3), np.nan), 30.0)

@@ -4,7 +4,8 @@
         [--set com_horizontal=1,step_limit=0.3] [--set ...] [--skip-defaults]
 
 Each ``--set`` is one configuration: ``BalanceConfig`` or ``RepairConfig`` fields overridden
-(comma-separated ``name=value``; a switch such as ``plant_feet`` takes 0 or 1); the defaults
+(comma-separated ``name=value``; a switch such as ``plant_feet`` takes 0 or 1), or the
+tracker's ``anchor_stance`` switch (``anchor_stance=0``: no stance anchoring); the defaults
 run first unless ``--skip-defaults``. Every take is tracked whole in the balance
 mode (no QP time limit, as in ``bench_balance.py --table``) from each start frame of
 ``--starts``: the walker's outcome is chaotic, so a single run per take moves by a few walks
@@ -44,14 +45,14 @@ def _settable(cls) -> dict[str, type]:
 def parse_setting(text: str) -> dict:
     """``a=1,b=0.3`` as BalanceConfig / RepairConfig keywords; ValueError for unknown names,
     fields that are neither numbers (rates, gains, weights) nor switches, or bad values."""
-    known = {**_settable(BalanceConfig), **_settable(RepairConfig)}
+    known = {**_settable(BalanceConfig), **_settable(RepairConfig), "anchor_stance": bool}
     out = {}
     for item in filter(None, text.split(",")):
         name, sep, value = item.partition("=")
         name = name.strip()
         if not sep or name not in known:
             raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a numeric or on/off "
-                             "BalanceConfig or RepairConfig field")
+                             "BalanceConfig or RepairConfig field, or anchor_stance")
         if known[name] is bool:
             if value.strip() not in ("0", "1"):
                 raise ValueError(f"{item!r}: {name} is a switch, 0 or 1")
@@ -64,8 +65,9 @@ def parse_setting(text: str) -> dict:
 def tracker_config(setting: dict):
     """The offline balance-mode TrackerConfig of one ``parse_setting`` result."""
     repair = {k: v for k, v in setting.items() if k in _settable(RepairConfig)}
-    balance = {k: v for k, v in setting.items() if k not in repair}
+    balance = {k: v for k, v in setting.items() if k not in repair and k != "anchor_stance"}
     cfg = mode_config("balance", balance, offline=True)
+    cfg.anchor_stance = setting.get("anchor_stance")
     if repair:
         cfg.repair = replace(cfg.repair or RepairConfig(), **repair)
     return cfg

@@ -129,6 +129,13 @@ class BalanceConfig:
     # Fallback PD (acceleration gains, scaled like the servo) when a solve fails.
     fallback_kp: float = 400.0
     fallback_kd: float = 40.0
+    # Follow the stance: the reference is moved in the floor plane towards where the simulated
+    # standing feet are relative to the reference's (follow_rate of the gap closed per frame),
+    # so a walker whose capture-point steps put it a few centimetres off the path walks on
+    # from where it stands instead of being pulled back onto the path (and counted as a path
+    # drift fall at 0.5 m). The offset is reported (TrackResult.follow).
+    follow_stance: bool = True
+    follow_rate: float = 1.0
     solver: str = "daqp"
     solve_timeout_s: float = 0.05
     # BLAS threads for the whole process (see limit_blas_threads); None leaves BLAS alone.
@@ -143,6 +150,8 @@ class BalanceConfig:
             raise ValueError(f"friction must be positive, got {self.friction}")
         if self.max_contacts < 1:
             raise ValueError(f"max_contacts must be at least 1, got {self.max_contacts}")
+        if not 0 < self.follow_rate <= 1:
+            raise ValueError(f"follow_rate must be in (0, 1], got {self.follow_rate}")
 
 
 @dataclass
@@ -690,6 +699,9 @@ class BalanceTracking:
         self._stream = None
         self._sub = 0
         self._frame_t = 0.0
+        self._follow_rate = cfg.follow_rate if cfg.follow_stance else 0.0
+        # (3,) metres the reference is moved by following the stance (x, y; z stays 0).
+        self.follow = np.zeros(3)
 
     @property
     def applied_repair(self) -> RepairConfig | None:
@@ -726,8 +738,10 @@ class BalanceTracking:
             self._build_reference()
             self.tracker.wall_s += time.perf_counter() - t0     # the repair counts as tracking
         if self._reference is None:
-            return qpos, qvel
-        state = self._reference.at(time_s)
+            q = qpos.copy()
+            q[:3] += self.follow
+            return q, qvel
+        state = self.reference_at(time_s)
         # The reference's hinge angles are unwrapped over the take (a joint that spins in a
         # generated walk reaches 4 pi); started there, a joint far outside its range explodes.
         q = self.controller.nearest_turn(state.qpos, qpos)
@@ -750,10 +764,31 @@ class BalanceTracking:
         if self._stream is not None:
             self._stream.push(self._frame_t, q_from, q_to)
         self._i = 0
+        self._follow_stance()
+
+    def _follow_stance(self) -> None:
+        """Move :attr:`follow` towards the floor-plane gap between the simulated standing feet
+        and the reference's (see BalanceConfig.follow_stance)."""
+        stance = getattr(self.controller, "last_stance", None)
+        if not self._follow_rate or stance is None or not stance.any():
+            return
+        src = self._stream if self._stream is not None else self._reference
+        ref = src.at(self._frame_t)
+        feet = self.tracker.data.xpos[self.feet][stance, :2]
+        gap = (feet - ref.foot_pos[stance, :2]).mean(axis=0)
+        self.follow[:2] += self._follow_rate * (gap - self.follow[:2])
 
     def reference_at(self, time_s: float) -> ReferenceState:
+        """The (repaired) reference state at ``time_s``, moved by :attr:`follow`."""
         src = self._stream if self._stream is not None else self._reference
-        return src.at(time_s)
+        state = src.at(time_s)
+        if self.follow.any():
+            shift = self.follow[:2]
+            state.qpos[:2] += shift
+            state.com[:2] += shift
+            if state.foot_pos is not None:
+                state.foot_pos[:, :2] += shift
+        return state
 
     def __call__(self, model, data, q_target, v_target) -> None:
         t = self._frame_t + self._i * model.opt.timestep

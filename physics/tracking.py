@@ -423,6 +423,9 @@ class TrackResult:
     zeros outside assist mode. anchor: (T, 3) the stance anchoring's offsets of the root, metres
     in the library's world (Y up; zeros when it is off): placed = kinematic + floor placement +
     anchor, so ``anchor`` is how far the reference as given was from what its feet can reach.
+    follow: (T, 3) likewise, how far the controller moved its reference to where the simulated
+    walker stands (the balance mode's BalanceConfig.follow_stance; zeros for pd and assist):
+    placed includes it too, so it is the walker's path error.
     """
 
     kinematic: Motion
@@ -442,6 +445,7 @@ class TrackResult:
     timestep: float
     swing_lift: np.ndarray
     anchor: np.ndarray | None = None
+    follow: np.ndarray | None = None
 
     @property
     def realtime_factor(self) -> float:
@@ -545,11 +549,14 @@ class Tracker:
         self._anchor = (StanceAnchor(self.model, self.layout.sole_geoms, self.config.anchor)
                         if anchoring else None)
         self._anchor_offsets: list[np.ndarray] = []     # a live stream's, frame by frame
+        self._follows: list[np.ndarray] = [np.zeros(3)]  # the controller's, frame by frame
         self._anchored: tuple[int, np.ndarray] | None = None
         if self._anchor is not None:
             if self._targets is not None:
+                t0 = time.perf_counter()
                 self._targets, self._motion_offsets = self._anchor.anchor_all(self._targets,
                                                                               self.config.fps)
+                self.wall_s += time.perf_counter() - t0     # a repair counts as tracking
                 q0 = self._targets[0].copy()
             else:
                 q0 = self._anchor(q0, self.config.fps)
@@ -603,11 +610,13 @@ class Tracker:
     def current_pose(self) -> Pose:
         """The simulated pose now (library convention, floor at y = 0)."""
         template = self._template
-        if self._anchor is not None:
+        move = self._follows[-1] + (self._anchor_offset_at(self.frame) if self._anchor is not None
+                                    else 0.0)
+        if np.any(move):
             # Joints above the body root (Bandai's joint_Root) come from the template: moved
-            # with the anchoring, they stay with the body instead of on the path as given.
+            # with the reference, they stay with the body instead of on the path as given.
             template = Pose(template.skeleton, template.rotations, template.translations.copy())
-            template.translations[self._top] += vec_from_mj(self._anchor_offset_at(self.frame))
+            template.translations[self._top] += vec_from_mj(move)
         return qpos_to_pose(self.layout, self.data.qpos, template)
 
     def step(self) -> Pose:
@@ -660,6 +669,13 @@ class Tracker:
         self.frame += 1
         self.time = self.frame / self.config.fps
         self._q_ref, self._template = q_to, target
+        # A controller that moves its reference with the walker (the balance mode following
+        # its stance) is judged against the reference so moved.
+        follow = getattr(self.controller, "follow", None)
+        if follow is not None:
+            self._follows.append(follow.copy())
+            q_to = q_to.copy()
+            q_to[:3] += follow
         failure = self._failure(q_to)
         if failure:
             kind, reason = failure
@@ -698,7 +714,8 @@ class Tracker:
                         kinematic.translations.copy(), fps, "reference (placed)")
         placed.translations[:, self._top, 1] += self.height_offset
         anchor = vec_from_mj(self.anchor_offsets[:len(sim)])
-        placed.translations[:, self._top] += anchor
+        follow = vec_from_mj(self.follow_offsets[:len(sim)])
+        placed.translations[:, self._top] += anchor + follow
         # The simulated poses in one conversion; the reference frames as tracked give what the
         # model does not simulate (the joints above the body root among them: taken as given,
         # they would stay on the unanchored path and count in the MPJPE).
@@ -714,7 +731,7 @@ class Tracker:
             assist_force=np.array(self.assist_forces), assist_torque=np.array(self.assist_torques),
             feedforward=self.config.feedforward, substeps=self.substeps,
             timestep=float(self.model.opt.timestep), swing_lift=np.array(self.swing_lifts),
-            anchor=anchor)
+            anchor=anchor, follow=follow)
 
     def stance_points(self, d: mujoco.MjData) -> list[tuple[int, np.ndarray]]:
         """(body id, world point on the floor) for each foot whose sole is within
@@ -768,6 +785,12 @@ class Tracker:
         self._anchor_offsets.append(self._anchor.offset.copy())
         self._anchored = (index, q.copy())
         return q
+
+    @property
+    def follow_offsets(self) -> np.ndarray:
+        """(T, 3) metres the controller moved the reference frame by frame so far (MuJoCo's
+        world; zeros for a controller that does not follow the walker)."""
+        return np.array(self._follows)
 
     @property
     def anchored(self) -> bool:

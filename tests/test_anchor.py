@@ -161,7 +161,7 @@ def test_the_balance_mode_anchors_and_reports_it_while_pd_follows_the_input(huma
                                           else humanoid.layout.root)
     moved = balance.placed.translations[:, root] - balance.kinematic.translations[:, root]
     moved[:, 1] -= Tracker(humanoid.model, walk, TrackerConfig(mode="balance")).height_offset
-    np.testing.assert_allclose(moved, balance.anchor, atol=1e-9)
+    np.testing.assert_allclose(moved, balance.anchor + balance.follow, atol=1e-9)
     off = Tracker(humanoid.model, walk, TrackerConfig(mode="balance", anchor_stance=False))
     assert not off.run(max_frames=frames).anchor.any()
 

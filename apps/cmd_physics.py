@@ -300,8 +300,10 @@ def track_report(result, tracker, source: str = "", model: str = "",
 
     Both metric sets are physics.metrics.motion_metrics on joint centres, floor y = 0: the
     kinematic input as given, the simulation as it ran. ``mpjpe_cm`` compares the simulation
-    with the reference as tracked (lifted by ``height_offset_cm`` and, where ``anchored``, moved
-    by the stance anchoring: ``path_repair`` says how far, see physics.metrics.path_repair).
+    with the reference as tracked (lifted by ``height_offset_cm``; where ``anchored``, moved by
+    the stance anchoring, ``path_repair`` saying how far, see physics.metrics.path_repair; in
+    balance mode moved with the walker's standing feet, ``path_follow``);
+    ``mpjpe_unfollowed_cm`` compares with the reference before that last move.
     """
     import numpy as np
 
@@ -316,8 +318,12 @@ def track_report(result, tracker, source: str = "", model: str = "",
     duration = result.duration_s
     mass = tracker.humanoid.total_mass
     forces = result.assist_force if len(result.assist_force) else [0.0]
+    placed_pos = result.placed.world_positions()
     phys.update({
-        "mpjpe_cm": metrics.mpjpe_cm(sim_pos, result.placed.world_positions()),
+        "mpjpe_cm": metrics.mpjpe_cm(sim_pos, placed_pos),
+        # Against the reference where it was before the controller moved it to the walker:
+        # global error, the walker's path error included.
+        "mpjpe_unfollowed_cm": metrics.mpjpe_cm(sim_pos, placed_pos - result.follow[:, None]),
         "falls": result.falls,
         "fall_times_s": [float(t) for t in result.fall_times],
         "fall_reasons": list(result.fall_reasons),
@@ -347,6 +353,7 @@ def track_report(result, tracker, source: str = "", model: str = "",
         "height_offset_cm": 100.0 * result.height_offset,
         "anchored": tracker.anchored,
         "path_repair": metrics.path_repair(result.anchor, fps),
+        "path_follow": metrics.path_repair(result.follow, fps),
         "body_mass_kg": mass,
         "kinematic": kin,
         "physics": phys,

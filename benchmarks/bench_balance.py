@@ -17,7 +17,10 @@ how many of them were path drift, the figure upright but 0.5 m off the reference
 foot sliding of the kinematic input and of the physics output, penetration, assist share,
 real-time factor and the stance anchoring's path repair (``path``: cm/s by which the
 reference's path was moved so that its standing foot neither slides nor hovers,
-physics/anchor.py; balance mode only), plus a push test (``--push N``: N newtons for 0.2 s on
+physics/anchor.py; balance mode only), how far the balance mode moved its reference to
+follow the walker's standing feet (``follow``: the largest floor-plane offset, cm;
+BalanceConfig.follow_stance) and the MPJPE before that move (``global``: against the
+reference where the input put it, the walker's path error included), plus a push test (``--push N``: N newtons for 0.2 s on
 the pelvis from the side and from behind, 1 s into the take).
 
 With ``--generated`` it tracks walks of the shipped checkpoint
@@ -158,6 +161,9 @@ def table_row(result, tracker) -> dict:
         "falls": result.falls,
         "drift": result.fall_reasons.count("path drift"),
         "mpjpe_cm": metrics.mpjpe_cm(sim_pos, result.placed.world_positions()),
+        "mpjpe_global_cm": metrics.mpjpe_cm(
+            sim_pos, result.placed.world_positions() - result.follow[:, None]),
+        "follow_max_cm": metrics.path_repair(result.follow, 30.0)["max_cm"],
         "slide_kin": kin.foot_slide_cm_s, "slide_phys": phys.foot_slide_cm_s,
         "pen_cm": phys.penetration_cm, "pen_max_cm": phys.penetration_max_cm,
         "assist": metrics.assist_share(result.assist_force if len(result.assist_force) else [0.0],
@@ -196,7 +202,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
     header = (f"{'take':44s} {'mode':8s} {'survival':>9s} {'falls':>5s} {'drift':>5s} "
               f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
-              f"{'assist':>6s} {'RT x':>5s} {'path':>5s}")
+              f"{'assist':>6s} {'RT x':>5s} {'path':>5s} {'follow':>6s} {'global':>7s}")
     print(header)
     rows = {mode: [] for mode in MODES}
     pushes = {mode: [] for mode in MODES}
@@ -213,7 +219,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
                   f"{r['slide_kin']:9.1f} "
                   f"{r['slide_phys']:10.1f} {r['slide_phys'] / r['slide_kin']:6.2f} "
                   f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}"
-                  f" {r['path_cm_s']:5.1f}", flush=True)
+                  f" {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c {r['mpjpe_global_cm']:6.1f}c",
+                  flush=True)
         if push > 0:
             directions = push_directions(motion)
             for mode in MODES:
@@ -243,7 +250,9 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
             f"({sum(r['falls'] for r in rows)} falls, {sum(r['drift'] for r in rows)} of them "
             f"path drift: upright, off the reference's path); MPJPE median "
             f"{np.median(mp):.1f} cm, "
-            f"max {mp.max():.1f}, under 5 cm on {int((mp < 5).sum())}; sliding median kinematic "
+            f"max {mp.max():.1f}, under 5 cm on {int((mp < 5).sum())} (global, before following "
+            f"the walker: median {np.median([r['mpjpe_global_cm'] for r in rows]):.1f} cm); "
+            f"sliding median kinematic "
             f"{np.median(kin[both]):.1f} -> physics {np.median(phys[both]):.1f} cm/s (physics "
             f"lower on {int((phys[both] < kin[both]).sum())} of {int(both.sum())}); penetration max "
             f"{max(r['pen_max_cm'] for r in rows):.2f} cm; assist median "
@@ -313,7 +322,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
     print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'drift':>5s} {'MPJPE':>7s} "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
-          f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s}")
+          f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s} {'follow':>6s} {'global':>7s}")
     totals = []
     for name, descs in generated_cases(seconds):
         gen.reset()
@@ -333,13 +342,15 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
               f"{r['slide_phys']:10.1f} "
               f"{r['slide_phys'] / max(r['slide_kin'], 1e-9):6.2f} {r['pen_cm']:5.2f} "
               f"{r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f} "
-              f"{gen.reseeds - reseeds:7d} {r['path_cm_s']:5.1f}", flush=True)
+              f"{gen.reseeds - reseeds:7d} {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c "
+              f"{r['mpjpe_global_cm']:6.1f}c", flush=True)
     whole = sum(r["falls"] == 0 for r in totals)
     print(f"{whole} of {len(totals)} walks tracked to the end without a fall "
           f"({sum(r['drift'] for r in totals)} of {sum(r['falls'] for r in totals)} falls path "
           f"drift); MPJPE under 5 cm "
           f"in {sum(r['mpjpe_cm'] < 5 for r in totals)}, median "
-          f"{np.median([r['mpjpe_cm'] for r in totals]):.1f} cm; median sliding ratio "
+          f"{np.median([r['mpjpe_cm'] for r in totals]):.1f} cm (global "
+          f"{np.median([r['mpjpe_global_cm'] for r in totals]):.1f} cm); median sliding ratio "
           f"{np.nanmedian([r['slide_phys'] / max(r['slide_kin'], 1e-9) for r in totals]):.2f}")
 
 

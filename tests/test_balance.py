@@ -641,6 +641,47 @@ def test_standing_under_a_side_push_without_falling(humanoid_xml):
     assert tracker.falls == 0
 
 
+def _moved_aside(xml, config, metres=0.12, frames=20):
+    """A standing tracker whose simulated body is moved ``metres`` along x after 10 frames (a
+    walker that stepped off its path), run ``frames`` frames in all."""
+    tracker, _ = _track(xml, _standing(), "balance", 10, config=config)
+    tracker.data.qpos[0] += metres
+    mujoco.mj_forward(tracker.model, tracker.data)
+    for _ in range(frames - 10):
+        tracker.step()
+    return tracker
+
+
+def test_the_balance_mode_follows_a_walker_that_stands_off_its_path(humanoid_xml):
+    tracker = _moved_aside(humanoid_xml, BalanceConfig(solve_timeout_s=10.0))
+    follow = tracker.follow_offsets
+    assert np.abs(follow[:10]).max() < 0.005      # standing where the reference stands
+    # Rate 1: the reference moves to where the standing feet are, and stays with them.
+    assert follow[-1, 0] == pytest.approx(0.12, abs=0.02)
+    assert abs(follow[-1, 1]) < 0.02 and follow[-1, 2] == 0.0
+    bt = tracker.controller
+    t = tracker.time
+    moved, given = bt.reference_at(t), bt._reference.at(t)
+    np.testing.assert_allclose(moved.qpos[:2] - given.qpos[:2], bt.follow[:2])
+    np.testing.assert_allclose(moved.foot_pos[:, :2] - given.foot_pos[:, :2],
+                               np.broadcast_to(bt.follow[:2], given.foot_pos[:, :2].shape))
+    result = tracker.run()
+    assert result.follow.shape == (result.physics.num_frames, 3)
+
+
+def test_not_following_the_stance_pulls_the_walker_back_onto_its_path(humanoid_xml):
+    tracker = _moved_aside(humanoid_xml, BalanceConfig(solve_timeout_s=10.0,
+                                                       follow_stance=False), frames=40)
+    assert not tracker.follow_offsets.any()
+    assert tracker.data.qpos[0] < tracker._q_ref[0] + 0.09    # on its way back
+
+
+def test_the_follow_rate_must_be_a_fraction():
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="follow_rate"):
+            BalanceConfig(follow_rate=bad)
+
+
 def test_solver_failures_fall_back_to_pd_with_a_warning_and_are_counted(humanoid_xml, caplog):
     # Every solve "times out": the controller must keep stepping on its PD fallback.
     with caplog.at_level(logging.WARNING, logger="physics.balance"):

@@ -72,6 +72,8 @@ def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(t
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-com-shift"], tmp_path, capsys)
     assert doc["repair"]["com_shift"] is False and doc["repair"]["plant_feet"] is True
     assert doc["anchored"] is True and doc["path_repair"]["max_cm"] >= 0.0
+    assert doc["path_follow"]["max_cm"] >= 0.0
+    assert doc["physics"]["mpjpe_unfollowed_cm"] >= 0.0
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-anchor"], tmp_path, capsys)
     assert doc["anchored"] is False and doc["path_repair"]["max_cm"] == 0.0
 

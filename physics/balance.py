@@ -34,7 +34,11 @@ the one the QP's accelerations predict. A failed solve (degenerate, solver failu
 non-finite result) is counted, logged, and that control period falls back to a PD step.
 
 :class:`BalanceTracking` is the ``"balance"`` mode of :class:`physics.tracking.Tracker`; the
-reference states it follows, repaired, come from :mod:`physics.reference`.
+reference states it follows, repaired, come from :mod:`physics.reference` (after the tracker's
+stance anchoring, :mod:`physics.anchor`). It follows its stance: each frame the reference is
+moved in the floor plane to where the simulated standing feet are relative to the reference's
+(``BalanceConfig.follow_stance``), so the walker is tracked relative to the foot it stands on and
+its path error is reported (``TrackResult.follow``) instead of pulled back onto the path.
 """
 from __future__ import annotations
 
@@ -133,7 +137,14 @@ class BalanceConfig:
     # standing feet are relative to the reference's (follow_rate of the gap closed per frame),
     # so a walker whose capture-point steps put it a few centimetres off the path walks on
     # from where it stands instead of being pulled back onto the path (and counted as a path
-    # drift fall at 0.5 m). The offset is reported (TrackResult.follow).
+    # drift fall at 0.5 m). The offset is reported (TrackResult.follow). On the 22 recorded
+    # walks from three start frames (bench_balance_settings.py), with stance anchoring: 53 of 66
+    # runs without a fall at rate 1 (13 falls, 1 path drift; pushes 93 of 132 survived), 46 at
+    # 0.3 (21 falls, 11 drift), 47 without following (26 falls, 22 drift; pushes 70 of 132);
+    # the 26 generated walks of bench_balance.py --generated fell 220, 227 and 269 times.
+    # The price is the path: the walker ends up to 2 m off the input's (tracking_table.txt's
+    # follow column). Landing the swing foot back towards the path by 0.03 or 0.2 of that error
+    # per step measured worse: 49 and 24 of the 66 runs without a fall, 232 and 368 falls.
     follow_stance: bool = True
     follow_rate: float = 1.0
     solver: str = "daqp"

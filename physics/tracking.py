@@ -53,6 +53,13 @@ generator's re-seed) the reset starts at rest rather than at the jump's velocity
 Floor placement. The reference is lifted or lowered once, by :attr:`Tracker.height_offset`
 metres, so its feet stand on the floor (see :meth:`Tracker._placement`); the simulated poses are
 in the floor's frame (library y = 0). :attr:`TrackResult.placed` is the reference as tracked.
+
+Stance anchoring and following (the balance mode's defaults). The reference is moved, frame by
+frame, so that its standing foot neither slides nor hovers (:mod:`physics.anchor`,
+``TrackerConfig.anchor_stance``; :attr:`TrackResult.anchor`), and the balance controller moves
+it on to where the simulated standing feet are (``BalanceConfig.follow_stance``;
+:attr:`TrackResult.follow`, the walker's path error): falls and the MPJPE are judged against
+the reference so moved, and both offsets are reported beside them.
 """
 from __future__ import annotations
 
@@ -672,8 +679,8 @@ class Tracker:
         # A controller that moves its reference with the walker (the balance mode following
         # its stance) is judged against the reference so moved.
         follow = getattr(self.controller, "follow", None)
+        self._follows.append(np.zeros(3) if follow is None else follow.copy())
         if follow is not None:
-            self._follows.append(follow.copy())
             q_to = q_to.copy()
             q_to[:3] += follow
         failure = self._failure(q_to)

@@ -156,6 +156,7 @@ def test_the_balance_mode_anchors_and_reports_it_while_pd_follows_the_input(huma
     assert balance.anchor.shape == (frames + 1, 3)
     assert np.abs(balance.anchor[-1, 0]) > 0.05       # the skate taken out of the path
     assert not pd.anchor.any()
+    assert pd.follow.shape == (frames + 1, 3) and not pd.follow.any()
     # The placed reference is the input moved by the anchoring (and the floor placement).
     root = humanoid.layout.skeleton.index(humanoid.layout.carriers[0] if humanoid.layout.carriers
                                           else humanoid.layout.root)

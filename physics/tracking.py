@@ -131,11 +131,14 @@ class TrackerConfig:
                    ``TrackResult.anchor`` and the metrics compare with the reference so moved.
                    None (default): on in the "balance" mode, off in "pd" and "assist" (the
                    baselines follow the input as given). Decided when the tracker is built.
-                   Why: on the 26 generated walks of ``bench_balance.py --generated`` (20 s)
-                   the balance mode fell 273 times instead of 324 (3 walks without a fall
-                   instead of 1), and on the 22 recorded walks from three start frames each
-                   (``bench_balance_settings.py``) 44 of 66 runs went without a fall instead of
-                   40, 26 falls instead of 36.
+                   Why (measured before following the stance): on the 26 generated walks of
+                   ``bench_balance.py --generated`` (20 s) the balance mode fell 269 times
+                   instead of 324 (2 walks without a fall instead of 1), and on the 22 recorded
+                   walks from three start frames each (``bench_balance_settings.py``) 47 of 66
+                   runs went without a fall instead of 40, 26 falls instead of 36, pushes 70 of
+                   132 survived instead of 69. Floor-plane anchoring alone: 46 of 66 and 315
+                   falls; putting the foot down without AnchorConfig's 1 cm dead band: 42 of 66
+                   and 294 falls.
     anchor:        the anchoring's :class:`~physics.anchor.AnchorConfig` (None: defaults).
     swing_clearance: in the "pd" and "assist" modes, a target pose's swing foot moving faster
                    than RepairConfig.clear_speed keeps at least this many metres under its lowest

@@ -26,7 +26,7 @@ from dataclasses import dataclass, fields
 import mujoco
 import numpy as np
 
-from physics.repair import clearance, foot_bodies, subtree_geoms
+from physics.repair import foot_bodies, sole_motion, subtree_geoms
 
 
 @dataclass
@@ -125,21 +125,10 @@ class StanceAnchor:
     def __call__(self, qpos: np.ndarray, fps: float) -> np.ndarray:
         """(nq,) the frame ``qpos`` (as given, ``fps`` after the previous one) anchored."""
         q = np.asarray(qpos, dtype=float)
-        m, d = self.model, self._data
         prev, self._previous = self._previous, q.copy()
-        if prev is None:
-            mujoco.mj_differentiatePos(m, self._v, 1.0 / fps, q, q)
-        else:
-            mujoco.mj_differentiatePos(m, self._v, 1.0 / fps, prev, q)
-        d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        F = len(self.feet)
-        height, vel = np.zeros(F), np.zeros((F, 2))
-        for f in range(F):
-            height[f], g, point = clearance(m, d, self._geoms[f], self._floor)
-            mujoco.mj_jac(m, d, self._jac, None, point, m.geom_bodyid[g])
-            vel[f] = (self._jac @ self._v)[:2]
+        height, vel = sole_motion(self.model, self._data, self._geoms, self._floor,
+                                  q if prev is None else prev, q, fps, self._v, self._jac)
+        vel = vel[:, :2]
         slip, above = stance_correction(vel, height,
                                         stance_weights(np.hypot(vel[:, 0], vel[:, 1]), height,
                                                        self.config))

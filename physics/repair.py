@@ -445,6 +445,29 @@ def clearance(model: mujoco.MjModel, data: mujoco.MjData, geoms: list[int],
     return best, best_g, point
 
 
+def sole_motion(model: mujoco.MjModel, data: mujoco.MjData, foot_geoms: list[list[int]],
+                floor: list[int], q_from: np.ndarray, q_to: np.ndarray, fps: float,
+                qvel: np.ndarray, jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((F,) clearance of each foot's lowest point in the pose ``q_to``, (F, 3) the velocity of
+    that point of the foot, a material point, going from ``q_from`` to ``q_to`` in 1/``fps`` s).
+
+    foot_geoms: per foot its geoms (:func:`subtree_geoms`); floor: the floor's geoms. ``data``
+    is left posed at ``q_to`` (kinematics and centres of mass computed); ``qvel`` (nv,) and
+    ``jac`` (3, nv) are the caller's scratch arrays (this runs every frame).
+    """
+    mujoco.mj_differentiatePos(model, qvel, 1.0 / fps, q_from, q_to)
+    data.qpos[:] = q_to
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    F = len(foot_geoms)
+    low, vel = np.zeros(F), np.zeros((F, 3))
+    for f in range(F):
+        low[f], g, point = clearance(model, data, foot_geoms[f], floor)
+        mujoco.mj_jac(model, data, jac, None, point, model.geom_bodyid[g])
+        vel[f] = jac @ qvel
+    return low, vel
+
+
 def foot_bodies(model: mujoco.MjModel, sole_geoms: list[str]) -> list[int]:
     """Body ids of the feet: per group of connected sole-geom bodies (foot and toes), the one
     nearest the root. Raises ValueError when the model has no sole geoms."""
@@ -489,16 +512,9 @@ class SwingClearance:
         q_from, q_to: (nq,) the previous target (as repaired) and the new one, ``fps`` apart.
         """
         m, d = self.model, self._data
-        mujoco.mj_differentiatePos(m, self._v, 1.0 / fps, q_from, q_to)
-        d.qpos[:] = q_to
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
+        low, vel = sole_motion(m, d, self.geoms, self.floor, q_from, q_to, fps, self._v,
+                               self._jac)
         F = len(self.feet)
-        low, vel = np.zeros(F), np.zeros((F, 3))
-        for f in range(F):
-            low[f], g, point = clearance(m, d, self.geoms[f], self.floor)
-            mujoco.mj_jac(m, d, self._jac, None, point, m.geom_bodyid[g])
-            vel[f] = self._jac @ self._v
         lift = swing_lift(vel, low, self.config)
         if not np.any(lift > 0):
             return q_to, lift

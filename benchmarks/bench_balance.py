@@ -20,8 +20,9 @@ reference's path was moved so that its standing foot neither slides nor hovers,
 physics/anchor.py; balance mode only), how far the balance mode moved its reference to
 follow the walker's standing feet (``follow``: the largest floor-plane offset, cm;
 BalanceConfig.follow_stance) and the MPJPE before that move (``global``: against the
-reference where the input put it, the walker's path error included), plus a push test (``--push N``: N newtons for 0.2 s on
-the pelvis from the side and from behind, 1 s into the take).
+reference where the input put it, the walker's path error included), plus a push test
+(``--push N``: N newtons for 0.2 s on the pelvis from the side and from behind, 1 s into the
+take).
 
 With ``--generated`` it tracks walks of the shipped checkpoint
 (``walknet/data/default.safetensors``, or ``--checkpoint``) in balance mode (``--mode`` picks

@@ -804,7 +804,7 @@ class Tracker:
 
     @property
     def anchored(self) -> bool:
-        """Whether this tracker anchors its reference to the stance (TrackerConfig.anchor_stance)."""
+        """Whether this tracker anchors its reference to the stance (``anchor_stance``)."""
         return self._anchor is not None
 
     def _anchor_offset_at(self, index: int) -> np.ndarray:

@@ -114,7 +114,12 @@ class BalanceConfig:
     # component of motion's error (capture-point stepping, see step_offset), at most
     # step_limit metres; time_to_land_s when the reference does not say when the foot lands.
     step_gain: float = 1.2
-    step_drift: float = 0.221594
+    # step_drift > 0 lands the foot further still, to steer the walker back onto the path; with
+    # follow_stance the path follows the walker, and 0 measured better than the 0.221594 tuned
+    # before it: on the 22 recorded walks from nine start frames each, 165 of 198 runs without a
+    # fall against 151, 39 falls against 48, the starts' MPJPE medians 5.4-7.2 cm against
+    # 7.3-9.9; pushes 93 of 132 survived either way; generated walks 219 falls against 220.
+    step_drift: float = 0.0
     step_limit: float = 0.8
     time_to_land_s: float = 0.25
     # Regularisers.

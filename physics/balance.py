@@ -146,9 +146,10 @@ class BalanceConfig:
     # walks from three start frames (bench_balance_settings.py), with stance anchoring: 53 of 66
     # runs without a fall at rate 1 (13 falls, 1 path drift; pushes 93 of 132 survived), 46 at
     # 0.3 (21 falls, 11 drift), 47 without following (26 falls, 22 drift; pushes 70 of 132);
-    # the 26 generated walks of bench_balance.py --generated fell 220, 227 and 269 times.
-    # The price is the path: the walker ends up to 2 m off the input's (tracking_table.txt's
-    # follow column). Landing the swing foot back towards the path by 0.03 or 0.2 of that error
+    # the 26 generated walks of bench_balance.py --generated fell 220, 227 and 269 times
+    # (all with step_drift 0.221594, before it became 0). The price is the path: per recorded
+    # take the walker strays up to 0.1-6 m from the input's (tracking_table.txt's follow
+    # column). Landing the swing foot back towards the path by 0.03 or 0.2 of that error
     # per step measured worse: 49 and 24 of the 66 runs without a fall, 232 and 368 falls.
     follow_stance: bool = True
     follow_rate: float = 1.0

@@ -21,7 +21,7 @@ reports as the reference's path repair (``TrackResult.anchor``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -51,12 +51,10 @@ class AnchorConfig:
     vertical_deadband: float = 0.01
 
     def __post_init__(self):
-        for f in fields(self):
-            if f.name in ("vertical", "vertical_deadband"):
-                continue
-            lo, hi = getattr(self, f.name)
+        for name in ("flight_speed", "flight_height", "other_speed", "other_height"):
+            lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
-                raise ValueError(f"AnchorConfig.{f.name} must be a band 0 <= from < to, "
+                raise ValueError(f"AnchorConfig.{name} must be a band 0 <= from < to, "
                                  f"got {(lo, hi)}")
         if not (math.isfinite(self.vertical_deadband) and self.vertical_deadband >= 0):
             raise ValueError("AnchorConfig.vertical_deadband must be >= 0, got "
@@ -94,8 +92,8 @@ def stance_correction(velocity: np.ndarray, height: np.ndarray, weights: np.ndar
     """
     w = np.asarray(weights, dtype=float)
     norm = max(float(w.sum()), 1.0)
-    return (w[:, None] * np.asarray(velocity, dtype=float)).sum(axis=0) / norm, \
-        float((w * np.asarray(height, dtype=float)).sum() / norm)
+    slip = (w[:, None] * np.asarray(velocity, dtype=float)).sum(axis=0) / norm
+    return slip, float((w * np.asarray(height, dtype=float)).sum() / norm)
 
 
 class StanceAnchor:

@@ -558,27 +558,30 @@ class Tracker:
             anchoring = self.mode == "balance"
         self._anchor = (StanceAnchor(self.model, self.layout.sole_geoms, self.config.anchor)
                         if anchoring else None)
-        self._anchor_offsets: list[np.ndarray] = []     # a live stream's, frame by frame
+        # Per reference frame, the anchoring's offsets: a whole Motion's at once (an array),
+        # a live stream's as its frames come (a list).
+        self._anchor_offsets: np.ndarray | list[np.ndarray] = []
         self._follows: list[np.ndarray] = [np.zeros(3)]  # the controller's, frame by frame
-        self._anchored: tuple[int, np.ndarray] | None = None
         if self._anchor is not None:
             if self._targets is not None:
                 t0 = time.perf_counter()
-                self._targets, self._motion_offsets = self._anchor.anchor_all(self._targets,
+                self._targets, self._anchor_offsets = self._anchor.anchor_all(self._targets,
                                                                               self.config.fps)
                 self.wall_s += time.perf_counter() - t0     # a repair counts as tracking
                 q0 = self._targets[0].copy()
             else:
                 q0 = self._anchor(q0, self.config.fps)
                 self._anchor_offsets.append(self._anchor.offset.copy())
-                self._anchored = (0, q0.copy())
         self._q_ref, self._template = q0, first
-        # The first frame's velocity needs the second frame; it is kept for the first step.
+        # The first frame's velocity needs the second frame; it is kept, with its qpos, for the
+        # first step.
         self._pending: Pose | None = None
+        self._pending_q: np.ndarray | None = None
         v0 = np.zeros(self.model.nv)
         try:
             self._pending = self._next_pose()
-            v0 = self._velocity(q0, self._target_qpos(self._pending, 1))
+            self._pending_q = self._target_qpos(self._pending, 1)
+            v0 = self._velocity(q0, self._pending_q)
         except EndOfReference:
             pass
         self._reset_to(*self._start_state(0.0, q0, v0))
@@ -639,13 +642,12 @@ class Tracker:
 
     def _advance(self) -> None:
         """:meth:`step` without building the simulated Pose (``run`` converts all at the end)."""
-        if self._pending is not None:
-            target, self._pending = self._pending, None
-        else:
-            target = self._next_pose()
+        pending, self._pending = self._pending, None
+        target = pending if pending is not None else self._next_pose()
         t0 = time.perf_counter()
         q_from = self._q_ref
-        q_to = self._target_qpos(target, self._consumed - 1)
+        q_to = (self._pending_q if pending is not None
+                else self._target_qpos(target, self._consumed - 1))
         lift = 0.0
         if self._clearance is not None:
             q_to, lifts = self._clearance(q_from, q_to, self.config.fps)
@@ -782,18 +784,14 @@ class Tracker:
 
     def _target_qpos(self, pose: Pose, index: int) -> np.ndarray:
         """The qpos of reference frame ``index`` (``pose``), placed on the floor and anchored
-        to its stance (a live stream's frames are asked for in order, the newest again at the
-        first step)."""
+        to its stance (a live stream's frames are asked for once each, in order)."""
         if self._targets is not None:
             return self._targets[index].copy()
         q = pose_to_qpos(self.layout, pose, self.height_offset)
         if self._anchor is None:
             return q
-        if self._anchored is not None and self._anchored[0] == index:
-            return self._anchored[1].copy()
         q = self._anchor(q, self.config.fps)
         self._anchor_offsets.append(self._anchor.offset.copy())
-        self._anchored = (index, q.copy())
         return q
 
     @property
@@ -808,8 +806,7 @@ class Tracker:
         return self._anchor is not None
 
     def _anchor_offset_at(self, index: int) -> np.ndarray:
-        offsets = self._motion_offsets if self._targets is not None else self._anchor_offsets
-        return offsets[min(index, len(offsets) - 1)]
+        return self._anchor_offsets[min(index, len(self._anchor_offsets) - 1)]
 
     @property
     def anchor_offsets(self) -> np.ndarray:
@@ -818,9 +815,7 @@ class Tracker:
         if self._anchor is None:
             n = len(self._targets) if self._targets is not None else self._consumed
             return np.zeros((n, 3))
-        if self._targets is not None:
-            return self._motion_offsets
-        return np.array(self._anchor_offsets)
+        return np.asarray(self._anchor_offsets)
 
     def _check_pose(self, pose: Pose) -> None:
         if not (np.all(np.isfinite(pose.rotations)) and np.all(np.isfinite(pose.translations))):

@@ -60,10 +60,17 @@ class MotionReference:
     derivatives linearly; past the last frame the reference holds it. The per-frame arrays are
     read at construction into the interpolation table: change ``qpos`` and call
     ``_kinematics()`` again rather than editing them in place.
+
+    pose_cache: a dict the caller keeps to reuse each pose's own kinematics (:meth:`_pose`)
+    across references that share frames (qpos bytes -> its kinematics; the caller trims it);
+    like: an earlier reference of the same model and feet whose model-derived tables (and
+    scratch MjData) this one shares. Both serve a live stream, which builds a reference per
+    frame over a window of mostly the same frames.
     """
 
     def __init__(self, model: mujoco.MjModel, qpos: np.ndarray, fps: float, feet: list[int],
-                 repair: RepairConfig | None = None):
+                 repair: RepairConfig | None = None, pose_cache: dict | None = None,
+                 like: "MotionReference | None" = None):
         qpos = np.asarray(qpos, dtype=float)
         if qpos.ndim != 2 or qpos.shape[1] != model.nq or len(qpos) < 2:
             raise ValueError(f"reference qpos must have shape (T >= 2, {model.nq}), got "
@@ -72,25 +79,39 @@ class MotionReference:
             raise ValueError("reference qpos contain NaN or infinite values")
         self.model, self.fps, self.feet = model, float(fps), list(feet)
         self.repair = repair = repair or RepairConfig()
-        self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
-        self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
-                           for b, gs in zip(self.feet, self._foot_geoms)]
-        self._legs = leg_dofs(model, self.feet)
-        self._toes = toe_bodies(model, self.feet)
-        # A sole's normal is a box's own z axis; feet of other shapes are planted, not turned.
-        boxes = self._sole_geom + [t[2] for t in self._toes]
-        self._flatten = all(model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes)
-        self._floor_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
-        self._boxes = np.array([g for gs in self._foot_geoms for g in sole_boxes(model, gs)], int)
+        if like is not None and (like.model is not model or like.feet != self.feet):
+            raise ValueError("like: a MotionReference of the same model and feet")
+        if like is None:
+            self._foot_geoms = [subtree_geoms(model, b) for b in self.feet]
+            self._sole_geom = [next((g for g in gs if model.geom_bodyid[g] == b), gs[0])
+                               for b, gs in zip(self.feet, self._foot_geoms)]
+            self._legs = leg_dofs(model, self.feet)
+            self._toes = toe_bodies(model, self.feet)
+            # A sole's normal is a box's own z axis; feet of other shapes are planted, not turned.
+            boxes = self._sole_geom + [t[2] for t in self._toes]
+            self._flatten = all(model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in boxes)
+            self._floor_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == 0]
+            self._boxes = np.array([g for gs in self._foot_geoms for g in sole_boxes(model, gs)],
+                                   int)
+            self._root = int(model.jnt_bodyid[0])
+            self._data = mujoco.MjData(model)
+        else:
+            for name in ("_foot_geoms", "_sole_geom", "_legs", "_toes", "_flatten",
+                         "_floor_geoms", "_boxes", "_root", "_data"):
+                setattr(self, name, getattr(like, name))
+        # qpos bytes -> _pose(qpos), for a caller that passes the same poses again (a live
+        # stream's window); None: nothing kept.
+        self._pose_cache = pose_cache
         self.qpos = qpos.copy()
-        self._kinematics()
+        self._kinematics(derive=False)
         # Repair: raise the body where the reference's feet dip below the floor (the physics
         # cannot follow them there); the lift is reported as ``floor_lift``.
         self.floor_lift = floor_lift(self.foot_clearance,
                                      np.linalg.norm(self.sole_vel[..., :2], axis=-1), fps, repair)
         if np.any(self.floor_lift > 0):
-            self.qpos[:, 2] += self.floor_lift
-            self._kinematics()
+            self._raise(self.floor_lift)
+        else:
+            self._derived()
         # Repair: planted feet stay where they landed (the physics cannot slide them), and rest
         # flat on the floor, neither above nor below it (see RepairConfig).
         self.foot_lock = np.zeros_like(self.foot_pos)
@@ -186,8 +207,9 @@ class MotionReference:
             out.append(support_halfspaces(pts, self.repair.com_shift_config.margin))
         return out
 
-    def _kinematics(self) -> None:
-        """Derivatives, centre of mass and feet of every frame of ``self.qpos``."""
+    def _kinematics(self, derive: bool = True) -> None:
+        """Derivatives, centre of mass and feet of every frame of ``self.qpos`` (``derive``
+        False: not yet what follows from them, :meth:`_derived`)."""
         model, qpos, fps = self.model, self.qpos, self.fps
         T, nv = len(qpos), model.nv
         self.qvel = np.zeros((T, nv))
@@ -199,47 +221,84 @@ class MotionReference:
         self._dq = np.zeros((T - 1, nv))
         for t in range(T - 1):
             mujoco.mj_differentiatePos(model, self._dq[t], 1.0, qpos[t], qpos[t + 1])
-        d = mujoco.MjData(model)
-        F = len(self.feet)
-        self.com = np.zeros((T, 3))
-        self.foot_pos = np.zeros((T, F, 3))
-        self.foot_quat = np.zeros((T, F, 4))
-        self.foot_vel = np.zeros((T, F, 3))
-        self.foot_angvel = np.zeros((T, F, 3))
-        self.foot_clearance = np.zeros((T, F))
-        self.sole_vel = np.zeros((T, F, 3))
-        self.sole_up = np.zeros((T, F, 3))
-        self.sole_point = np.zeros((T, F, 3))
-        self.toe_up = np.zeros((T, F, 3))
-        box_pos = np.zeros((T, len(self._boxes), 3))
-        box_mat = np.zeros((T, len(self._boxes), 9))
-        jac = np.zeros((6, nv))
-        root = int(model.jnt_bodyid[0])
-        for t in range(T):
-            d.qpos[:] = qpos[t]
-            mujoco.mj_kinematics(model, d)
-            mujoco.mj_comPos(model, d)
-            self.com[t] = d.subtree_com[root]
-            box_pos[t], box_mat[t] = d.geom_xpos[self._boxes], d.geom_xmat[self._boxes]
-            for f, b in enumerate(self.feet):
-                self.foot_pos[t, f] = d.xpos[b]
-                # The sole's normal: the foot box's own z axis (physics/bodyplan.py builds it
-                # flat in the mean stance pose).
-                self.sole_up[t, f] = d.geom_xmat[self._sole_geom[f]][[2, 5, 8]]
-                if self._toes:
-                    self.toe_up[t, f] = d.geom_xmat[self._toes[f][2]][[2, 5, 8]]
-                self.foot_quat[t, f] = d.xquat[b]
-                mujoco.mj_jacBody(model, d, jac[:3], jac[3:], b)
-                vel = jac @ self.qvel[t]
-                self.foot_vel[t, f], self.foot_angvel[t, f] = vel[:3], vel[3:]
-                self.foot_clearance[t, f], g, point = clearance(model, d, self._foot_geoms[f],
-                                                                self._floor_geoms)
-                self.sole_point[t, f] = point
-                mujoco.mj_jac(model, d, jac[:3], None, point, model.geom_bodyid[g])
-                self.sole_vel[t, f] = jac[:3] @ self.qvel[t]
+        cache = self._pose_cache
+        poses = []
+        for q in qpos:
+            key = q.tobytes() if cache is not None else None
+            pose = cache.get(key) if cache is not None else None
+            if pose is None:
+                pose = self._pose(q)
+                if cache is not None:
+                    cache[key] = pose
+            poses.append(pose)
+        (self.com, self.foot_pos, self.foot_quat, self.sole_up, self.toe_up, self.foot_clearance,
+         self.sole_point, box_pos, box_mat, J_foot, J_sole) = (np.stack(x) for x in zip(*poses))
+        vel = np.einsum("tfin,tn->tfi", J_foot, self.qvel)              # (T, F, 6)
+        self.foot_vel, self.foot_angvel = vel[..., :3], vel[..., 3:]
+        self.sole_vel = np.einsum("tfin,tn->tfi", J_sole, self.qvel)    # (T, F, 3)
         # (T, 4 B, 3) corners of every sole face (the support polygon's candidates).
         self.sole_corners = sole_face_corners(box_pos, box_mat, model.geom_size[self._boxes]
                                               ).reshape(T, -1, 3)
+        if derive:
+            self._derived()
+
+    def _pose(self, q: np.ndarray) -> tuple:
+        """What the kinematics of one pose q (nq,) give, whatever its neighbours: centre of mass
+        (3,); per foot (F) its body's position (3) and quaternion (4), its sole's and toe's up
+        axes (3), its lowest point's clearance and position (3); the sole boxes' positions (B, 3)
+        and orientations (B, 9); the foot bodies' Jacobians (F, 6, nv) and their lowest points'
+        (F, 3, nv), which turn the frame's velocity into theirs."""
+        model, d, nv = self.model, self._data, self.model.nv
+        F = len(self.feet)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(model, d)
+        mujoco.mj_comPos(model, d)
+        com = d.subtree_com[self._root].copy()
+        foot_pos, foot_quat = d.xpos[self.feet].copy(), d.xquat[self.feet].copy()
+        # The sole's normal: the foot box's own z axis (physics/bodyplan.py builds it flat in
+        # the mean stance pose).
+        sole_up = d.geom_xmat[self._sole_geom][:, [2, 5, 8]].copy()
+        toe_up = (d.geom_xmat[[t[2] for t in self._toes]][:, [2, 5, 8]].copy() if self._toes
+                  else np.zeros((F, 3)))
+        lowest, point = np.zeros(F), np.zeros((F, 3))
+        J_foot, J_sole = np.zeros((F, 6, nv)), np.zeros((F, 3, nv))
+        for f, b in enumerate(self.feet):
+            mujoco.mj_jacBody(model, d, J_foot[f, :3], J_foot[f, 3:], b)
+            lowest[f], g, point[f] = clearance(model, d, self._foot_geoms[f], self._floor_geoms)
+            mujoco.mj_jac(model, d, J_sole[f], None, point[f], model.geom_bodyid[g])
+        return (com, foot_pos, foot_quat, sole_up, toe_up, lowest, point,
+                d.geom_xpos[self._boxes].copy(), d.geom_xmat[self._boxes].copy(), J_foot, J_sole)
+
+    def _raise(self, dz: np.ndarray) -> None:
+        """``self.qpos`` raised by dz (T,) m, and its kinematics with it, without recomputing
+        them: a vertical translation moves every point of the body by dz and turns nothing, and
+        the free joint's linear velocity (world axes) is every point's linear velocity's share
+        of it, so only heights and vertical velocities change. The same numbers as
+        ``_kinematics()`` to rounding, at a fraction of its cost (the live stream runs this
+        every frame)."""
+        T = len(self.qpos)
+        self.qpos[:, 2] += dz
+        fps = self.fps
+        idx = np.arange(T)
+        t0, t1 = np.maximum(idx - 1, 0), np.minimum(idx + 1, T - 1)
+        dvz = (dz[t1] - dz[t0]) * fps / np.maximum(t1 - t0, 1)
+        self.qvel[:, 2] += dvz
+        self.qacc = np.gradient(self.qvel, 1.0 / fps, axis=0)
+        self._dq[:, 2] += np.diff(dz)
+        self.com[:, 2] += dz
+        self.foot_pos[..., 2] += dz[:, None]
+        self.sole_point[..., 2] += dz[:, None]
+        self.sole_corners[..., 2] += dz[:, None]
+        # clearance() caps the distance at 1 m.
+        self.foot_clearance = np.minimum(self.foot_clearance + dz[:, None], 1.0)
+        self.foot_vel[..., 2] += dvz[:, None]
+        self.sole_vel[..., 2] += dvz[:, None]
+        self._derived()
+
+    def _derived(self) -> None:
+        """What follows from the per-frame kinematics: their derivatives, when each foot is next
+        planted, and the interpolation table."""
+        T, F, fps = len(self.qpos), len(self.feet), self.fps
         dt = 1.0 / fps
         self.com_vel = np.gradient(self.com, dt, axis=0)
         self.com_acc = np.gradient(self.com_vel, dt, axis=0)
@@ -324,6 +383,9 @@ class StreamReference:
         self._frames: list[np.ndarray] = []
         self._t0 = 0.0
         self._ref: MotionReference | None = None
+        # Each frame's own kinematics, computed once: consecutive windows share all but one
+        # frame (without it the window's kinematics were most of the stream's reference cost).
+        self._poses: dict = {}
 
     def push(self, time_s: float, q_from: np.ndarray, q_to: np.ndarray) -> None:
         """The frame starting at ``time_s`` goes from ``q_from`` to ``q_to``."""
@@ -332,9 +394,13 @@ class StreamReference:
         self._frames.append(q_to.copy())
         self._frames = self._frames[-self.window:]
         self._t0 = time_s - (len(self._frames) - 2) / self.fps
-        self._ref = MotionReference(self.model, np.array(self._frames), self.fps, self.feet,
-                                    self.repair)
+        frames = np.array(self._frames)
+        self._ref = MotionReference(self.model, frames, self.fps, self.feet, self.repair,
+                                    pose_cache=self._poses, like=self._ref)
         self._ref.time_to_plant = None
+        keep = {q.tobytes() for q in frames}
+        for key in [k for k in self._poses if k not in keep]:
+            del self._poses[key]
 
     def at(self, time_s: float) -> ReferenceState:
         if self._ref is None:

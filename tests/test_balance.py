@@ -9,6 +9,7 @@ recorded-walk comparison with PD-only needs ../shared/data and skips without it.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 
@@ -494,6 +495,42 @@ def test_motion_reference_interpolates_and_finds_the_feet(humanoid_xml):
         MotionReference(hum.model, qpos * np.nan, walk.fps, feet)
     with pytest.raises(ValueError, match="shape"):
         MotionReference(hum.model, qpos[:1], walk.fps, feet)
+
+
+def _same_reference(a: MotionReference, b: MotionReference, atol: float) -> None:
+    for name in ("qpos", "qvel", "qacc", "com", "com_vel", "com_acc", "foot_pos", "foot_vel",
+                 "foot_acc", "foot_quat", "foot_angvel", "foot_clearance", "sole_vel",
+                 "sole_point", "sole_up", "sole_corners", "_dq", "_packed"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=atol, err_msg=name)
+
+
+def test_the_floor_lift_moves_the_kinematics_as_recomputing_them_would(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
+    sunk = qpos.copy()
+    sunk[:, 2] -= 0.04 + 0.02 * np.sin(np.arange(len(qpos)) / 5)   # feet below the floor
+    repair = RepairConfig(plant_feet=False, com_shift=False)
+    lifted = MotionReference(model, sunk, fps, feet, repair)
+    assert lifted.floor_lift.min() > 0.005 and np.ptp(lifted.floor_lift) > 0.02
+    # Recomputed from the lifted frames, pose by pose.
+    direct = copy.copy(lifted)
+    direct._kinematics()
+    _same_reference(lifted, direct, atol=1e-9)
+
+
+def test_a_stream_reuses_each_frames_kinematics_and_answers_as_a_fresh_window(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
+    stream = StreamReference(model, fps, feet)
+    for i in range(12):
+        stream.push(i / fps, qpos[i], qpos[i + 1])
+        window = qpos[max(0, i + 2 - stream.window):i + 2]
+        # Only the window's own frames are kept.
+        assert set(stream._poses) == {q.tobytes() for q in window}
+        fresh = MotionReference(model, window, fps, feet, stream.repair)
+        _same_reference(stream._ref, fresh, atol=1e-12)
+        t = (i + 0.3) / fps
+        np.testing.assert_allclose(stream.at(t).com, fresh.at(t - stream._t0).com, atol=1e-12)
+    with pytest.raises(ValueError, match="same model"):
+        MotionReference(load_humanoid(humanoid_xml).model, qpos[:4], fps, feet, like=stream._ref)
 
 
 def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):

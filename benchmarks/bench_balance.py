@@ -4,7 +4,9 @@
 
 1. One character, one core: ``Tracker.run`` on the same take in "pd", "assist" and "balance"
    mode, simulated seconds per wall second (best of ``--repeats``), and balance's ratio to PD's;
-   the aim is 10x real time with the solver included.
+   the aim is 10x real time with the solver included. The "live" row is the balance mode fed
+   the same take frame by frame, as a generator's stream (``physics.reference.StreamReference``:
+   no lookahead, so no planting or centre-of-mass repair, and a reference rebuilt each frame).
 2. Inside balance mode: the QP solve time per control step (mean, 95th percentile, max), solves
    per simulated second, and the share of the run they take.
 3. The condensed QP on one recorded controller state, solver against solver (casadi plugins):
@@ -106,12 +108,27 @@ def take_and_model(path: Path | None, seconds: float):
     return path.name, motion, str(model) if isinstance(model, Path) else model
 
 
-def run_mode(model, motion, mode: str, repeats: int, rate: dict | None = None):
+class _Replay:
+    """A Motion handed to the tracker frame by frame, as a live stream (no lookahead)."""
+
+    def __init__(self, motion):
+        # Not ``.motion``: the tracker takes a reference with one for a whole Motion.
+        self._motion, self.skeleton, self.fps = motion, motion.skeleton, float(motion.fps)
+        self._i = 0
+
+    def step(self):
+        pose = self._motion.frame(min(self._i, self._motion.num_frames - 1))
+        self._i += 1
+        return pose
+
+
+def run_mode(model, motion, mode: str, repeats: int, rate: dict | None = None,
+             stream: bool = False):
     best = None
     for _ in range(repeats):
-        tracker = Tracker(model, motion, mode_config(mode, rate))
+        tracker = Tracker(model, _Replay(motion) if stream else motion, mode_config(mode, rate))
         cpu = time.thread_time()
-        result = tracker.run()
+        result = tracker.run(max_frames=motion.num_frames - 1 if stream else None)
         tracker.cpu_s = time.thread_time() - cpu   # this thread's CPU time: robust to load
         if best is None or result.realtime_factor > best[0].realtime_factor:
             best = (result, tracker)
@@ -400,13 +417,16 @@ def main(argv=None) -> int:
     print(f"take: {label}, {motion.num_frames / 30.0:.1f} s at 30 fps\n")
     print(f"{'mode':20s} {'real-time x':>12s} {'vs pd':>7s} {'CPU-time x':>11s} {'falls':>6s}")
     runs = [(mode, None) for mode in MODES if mode != "balance"]
-    runs += [("balance", i) for i in range(len(rates))]
-    results = {run: run_mode(model, motion, run[0], args.repeats,
-                             None if run[1] is None else rates[run[1]]) for run in runs}
+    runs += [("balance", i) for i in range(len(rates))] + [("stream", 0)]
+    results = {run: run_mode(model, motion, "balance" if run[0] == "stream" else run[0],
+                             args.repeats, None if run[1] is None else rates[run[1]],
+                             stream=run[0] == "stream") for run in runs}
     pd_rtf = results[("pd", None)][0].realtime_factor
     for (mode, _), (r, tr) in results.items():
-        c = tr.controller.controller.config if mode == "balance" else None
+        c = tr.controller.controller.config if mode in ("balance", "stream") else None
         label = mode if c is None else f"balance@{c.control_hz:g}/{c.servo_kp:g}/{c.servo_kd:g}"
+        if mode == "stream":
+            label = f"{label} live"
         print(f"{label:20s} {r.realtime_factor:12.1f} {r.realtime_factor / pd_rtf:7.2f} "
               f"{r.duration_s / max(tr.cpu_s, 1e-9):11.1f} {r.falls:6d}")
     for i in range(len(rates)):

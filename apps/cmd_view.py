@@ -32,6 +32,9 @@ def register(subparsers) -> None:
     p.add_argument("--size", default="1280x720", help="picture size WIDTHxHEIGHT (default 1280x720)")
     p.add_argument("--no-physics", action="store_true", help="kinematic only (no MuJoCo tracking)")
     p.add_argument("--pd", action="store_true", help="track with PD only (no assist forces)")
+    p.add_argument("--balance", action="store_true",
+                   help="track with the balance controller: joint torques only, no assist "
+                        "(physics/balance.py; the panel's balance toggle)")
     p.add_argument("--no-ghost", action="store_true", help="hide the kinematic target")
     p.add_argument("--foot-lock", action="store_true",
                    help="start with the foot lock on (F toggles it: walknet.footlock)")
@@ -92,7 +95,10 @@ def build_session(args):
     table = checkpoint.table
     timeline = Timeline.load(args.script, table) if args.script else None
     source = BatchGenerator(checkpoint, args.crowd, rng=args.seed)
+    if args.balance and args.pd:
+        raise UserError("--balance and --pd are two tracking modes: pick one")
     controls = Controls(table=table, physics=not args.no_physics, assist=not args.pd,
+                        balance=args.balance,
                         ghost=not args.no_ghost, follow_path=args.follow,
                         foot_lock=args.foot_lock)
     physics = None

@@ -56,6 +56,7 @@ def test_headless_writes_the_video_and_screenshot(checkpoint_path, tmp_path, cap
     (["--headless", "--seconds", "1", "--record", "/no/such/dir/x.mp4"], "does not exist"),
     (["--headless", "--seconds", "1", "--checkpoint", "/no/such/model.safetensors"], "no model at"),
     (["--headless", "--seconds", "1", "--crowd", "0"], "--crowd must be at least 1"),
+    (["--headless", "--seconds", "1", "--balance", "--pd"], "pick one"),
 ])
 def test_bad_options_fail_in_one_line(args, message, capsys, checkpoint_path):
     if "--checkpoint" not in args:

@@ -175,6 +175,20 @@ def test_physics_follows_its_toggles(checkpoint, physics):
     assert tracker.frame == frames + 1
 
 
+def test_the_balance_toggle_tracks_with_joint_torques_only_and_back(checkpoint, physics):
+    s = session(checkpoint, physics=physics)
+    s.controls.balance = True
+    for _ in range(4):
+        s.step()
+    tracker = s.agents[0].tracker
+    assert tracker.mode == "balance" and tracker.frame >= 2
+    assert not tracker.assist_forces or max(tracker.assist_forces) == 0.0
+    # Balance keeps state of its own: switching to or from it builds a new tracker.
+    s.controls.balance = False
+    s.step()
+    assert s.agents[0].tracker is not tracker and s.agents[0].tracker.mode == "assist"
+
+
 def test_the_foot_lock_toggle_reaches_the_generator_and_keeps_the_walk_in_place(checkpoint):
     s = session(checkpoint)
     s.step()

@@ -75,6 +75,9 @@ class Controls:
     descriptor: Descriptor = field(default_factory=Descriptor)
     physics: bool = True
     assist: bool = True
+    # Track with the balance controller (physics/balance.py: joint torques only, no assist);
+    # takes precedence over ``assist``.
+    balance: bool = False
     ghost: bool = True
     trail: bool = True
     paused: bool = False
@@ -86,6 +89,11 @@ class Controls:
 
     def __post_init__(self):
         self.descriptor = self.descriptor.validated(self.table, clamp=True)
+
+    @property
+    def tracking(self) -> str:
+        """The physics tracking mode asked for: "balance", "assist" or "pd"."""
+        return "balance" if self.balance else "assist" if self.assist else "pd"
 
     def update(self, **values) -> None:
         """Set descriptor fields (direction, valence, arousal, signature, function), clamped."""

@@ -142,9 +142,9 @@ class Panel:
         imgui.new_line()
 
     def _toggles(self, c: Controls) -> None:
-        toggles = (("physics", "physics"), ("assist", "assist"), ("ghost", "ghost"),
-                   ("trail", "trail"), ("paused", "pause"), ("follow_path", "follow path"),
-                   ("foot_lock", "foot lock (F)"))
+        toggles = (("physics", "physics"), ("assist", "assist"), ("balance", "balance"),
+                   ("ghost", "ghost"), ("trail", "trail"), ("paused", "pause"),
+                   ("follow_path", "follow path"), ("foot_lock", "foot lock (F)"))
         for i, (name, label) in enumerate(toggles):
             changed, v = imgui.checkbox(label, getattr(c, name))
             self._keep(f"toggle {name}")

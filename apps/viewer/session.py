@@ -214,7 +214,8 @@ class SessionConfig:
     max_physical: int | None = None
 
 
-TrackerFactory = Callable[[Skeleton, object, bool], object]
+# (skeleton, reference stream, tracking mode "assist" / "pd" / "balance") -> a Tracker
+TrackerFactory = Callable[[Skeleton, object, str], object]
 
 
 class PhysicsFactory:
@@ -255,10 +256,10 @@ class PhysicsFactory:
             log.info("physics humanoid: %s", self.source)
         return self._humanoid
 
-    def __call__(self, skeleton: Skeleton, reference, assist: bool):
+    def __call__(self, skeleton: Skeleton, reference, mode: str):
         from physics.tracking import Tracker, TrackerConfig
 
-        return Tracker(self.humanoid(), reference, TrackerConfig(mode="assist" if assist else "pd"))
+        return Tracker(self.humanoid(), reference, TrackerConfig(mode=mode))
 
 
 class Session:
@@ -311,7 +312,7 @@ class Session:
         self.frame = 0
         self.falls = 0
         self._sliding = (math.nan, math.nan)
-        self._assist = self.controls.assist
+        self._tracking = self.controls.tracking
         self._physics_cost = Rolling(30)  # ms per simulated agent per frame
         self._adjusted_at = 0
         self.notes: list[str] = []
@@ -331,7 +332,7 @@ class Session:
             return  # the tracker starts from a pose: wait for the first generated one
         try:
             a.tracker = self.tracker_factory(self.skeleton, _Reference(a, self.skeleton, self.fps),
-                                             self.controls.assist)
+                                             self.controls.tracking)
         except Exception as e:  # a model that cannot be built must not take the viewer down
             log.error("agent %d: physics could not start (%s); showing it kinematically", a.index, e)
             self.notes.append(f"physics unavailable: {e}")
@@ -365,11 +366,10 @@ class Session:
     def _update_membership(self) -> None:
         if self.tracker_factory is None and self.controls.physics:
             self.controls.physics = False  # no physics in this session: the toggle cannot hold
-        if self.controls.assist != self._assist:
+        if self.controls.tracking != self._tracking:
             # Switched in place, so the figure goes on from where it is instead of snapping back
-            # onto the target; a tracker that cannot switch is rebuilt.
-            self._assist = self.controls.assist
-            mode = "assist" if self._assist else "pd"
+            # onto the target; a tracker that cannot switch (to or from balance) is rebuilt.
+            self._tracking = mode = self.controls.tracking
             for a in self.physical:
                 try:
                     a.tracker.set_mode(mode)

@@ -771,7 +771,8 @@ class BalanceTracking:
         self._reference = self._motion_reference()
         if self._reference is None:
             tr = self.tracker
-            self._stream = StreamReference(tr.model, tr.config.fps, self.feet, self.repair)
+            self._stream = StreamReference(tr.model, tr.config.fps, self.feet, self.repair,
+                                           default_landing_s=self.controller.config.time_to_land_s)
 
     def frame(self, q_from: np.ndarray, q_to: np.ndarray, v_ref: np.ndarray) -> None:
         tr = self.tracker

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections import deque
 from dataclasses import dataclass
 
 import mujoco
@@ -327,6 +328,16 @@ class MotionReference:
             self._slices.append((slice(i, i + n), x.shape[1:]))
             i += n
 
+    def set_time_to_plant(self, seconds: np.ndarray) -> None:
+        """Replace :attr:`time_to_plant` (T, F) seconds (a live stream's predicted landings)."""
+        seconds = np.asarray(seconds, dtype=float)
+        if seconds.shape != self.time_to_plant.shape or not np.all(seconds >= 0):
+            raise ValueError(f"time_to_plant must be {self.time_to_plant.shape} seconds >= 0, "
+                             f"got shape {seconds.shape}")
+        self.time_to_plant = seconds
+        sl, _ = self._slices[-1]
+        self._packed[:, sl] = seconds
+
     def at(self, time_s: float) -> ReferenceState:
         f = float(np.clip(time_s, 0.0, self.duration)) * self.fps
         k = min(int(f), len(self.qpos) - 2)
@@ -356,17 +367,66 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
     return out
 
 
+class LandingPredictor:
+    """When each swinging foot of a live stream will land: its lift-off plus the median of the
+    stream's last ``memory`` swings (any foot), frame by frame and causally.
+
+    A whole take knows when its feet land (:attr:`MotionReference.time_to_plant`); a stream does
+    not, and without it the balance controller lands every swing foot ``default_s`` ahead and
+    takes no early touchdown as a landing. On four generated walks of 20 s tracked as whole
+    Motions, dropping the landing times took the falls from 1 to 14, and this prediction from
+    the frames so far brought them back to 2. Until a swing has been seen whole (the start, a
+    jump) it predicts ``default_s``; a foot overdue predicts 0.
+    """
+
+    def __init__(self, n_feet: int, fps: float, default_s: float, memory: int = 4):
+        self.fps, self.default_s = float(fps), float(default_s)
+        self.swings: deque = deque(maxlen=int(memory))   # frames each recent swing lasted
+        self._lift = np.zeros(n_feet, dtype=int)      # the frame each foot lifted off
+        self._swinging = np.zeros(n_feet, dtype=bool)
+        self._whole = np.zeros(n_feet, dtype=bool)    # its lift-off was seen
+        self._frame = 0
+
+    def restart(self) -> None:
+        """The stream jumped: swings in progress have no known start (their length is not
+        learnt); the lengths learnt so far are kept."""
+        self._whole[:] = False
+
+    def update(self, planted: np.ndarray) -> np.ndarray:
+        """(F,) seconds to each foot's landing at the next frame, whose feet are ``planted``
+        (F,) bool (0 for a planted foot)."""
+        planted = np.asarray(planted, dtype=bool)
+        out = np.zeros(len(planted))
+        for f, down in enumerate(planted):
+            if down:
+                if self._swinging[f] and self._whole[f]:
+                    self.swings.append(self._frame - self._lift[f])
+                self._swinging[f] = False
+                self._whole[f] = True
+                continue
+            if not self._swinging[f]:
+                self._swinging[f], self._lift[f] = True, self._frame
+            if self.swings:
+                left = float(np.median(self.swings)) - (self._frame - self._lift[f])
+                out[f] = max(left, 0.0) / self.fps
+            else:
+                out[f] = self.default_s
+        self._frame += 1
+        return out
+
+
 class StreamReference:
     """Reference states from a live pose stream, one frame of lookahead.
 
     The tracker hands each frame's start and end qpos; the last ``window`` frames are kept and
     a :class:`MotionReference` over them answers queries between the last two (derivatives
-    there are one-sided at the newest frame; when feet will land is unknown, so the controller
-    falls back to its ``time_to_land_s``).
+    there are one-sided at the newest frame). When feet will land is predicted from the
+    stream's earlier swings (:class:`LandingPredictor`; ``default_landing_s`` before any).
     """
 
     def __init__(self, model: mujoco.MjModel, fps: float, feet: list[int],
-                 repair: RepairConfig | None = None, window: int = 6):
+                 repair: RepairConfig | None = None, window: int = 6,
+                 default_landing_s: float = 0.25):
         # The foot lock needs a stance's landing frame, which a short window may not hold; the
         # planting repair fades in before a landing the stream has not shown yet, and re-solving
         # its inverse kinematics over the window every frame cost 7 ms a frame (the balance
@@ -386,18 +446,28 @@ class StreamReference:
         # Each frame's own kinematics, computed once: consecutive windows share all but one
         # frame (without it the window's kinematics were most of the stream's reference cost).
         self._poses: dict = {}
+        self.landing = LandingPredictor(len(feet), fps, default_landing_s)
+        self._to_plant: list[np.ndarray] = []       # per frame of the window, as predicted
 
     def push(self, time_s: float, q_from: np.ndarray, q_to: np.ndarray) -> None:
         """The frame starting at ``time_s`` goes from ``q_from`` to ``q_to``."""
-        if not self._frames or not np.allclose(self._frames[-1], q_from):
+        jump = not self._frames or not np.allclose(self._frames[-1], q_from)
+        if jump:
             self._frames = [q_from.copy()]          # first frame, or a jump (a reset)
+            self.landing.restart()
         self._frames.append(q_to.copy())
         self._frames = self._frames[-self.window:]
         self._t0 = time_s - (len(self._frames) - 2) / self.fps
         frames = np.array(self._frames)
-        self._ref = MotionReference(self.model, frames, self.fps, self.feet, self.repair,
-                                    pose_cache=self._poses, like=self._ref)
-        self._ref.time_to_plant = None
+        self._ref = ref = MotionReference(self.model, frames, self.fps, self.feet, self.repair,
+                                          pose_cache=self._poses, like=self._ref)
+        # Each frame's landing times as predicted when it was the newest, so that they do not
+        # change under the controller (a frame's planting is judged once, causally).
+        if jump:
+            self._to_plant = [self.landing.update(ref._planted[0])]
+        self._to_plant.append(self.landing.update(ref._planted[-1]))
+        self._to_plant = self._to_plant[-len(frames):]
+        ref.set_time_to_plant(np.array(self._to_plant))
         keep = {q.tobytes() for q in frames}
         for key in [k for k in self._poses if k not in keep]:
             del self._poses[key]

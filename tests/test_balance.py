@@ -21,7 +21,7 @@ from physics.balance import (BalanceConfig, BalanceController, Rows, pyramid_bas
                              pyramid_basis_batch, step_offset)
 from physics.mjcf import build_humanoid, load_humanoid
 from physics.qp import CondensedQP, condense, reduced_objective
-from physics.reference import MotionReference, StreamReference
+from physics.reference import LandingPredictor, MotionReference, StreamReference
 from physics.repair import (RepairConfig, flatten_rotations, floor_lift, foot_bodies,
                             foot_lock_offsets, leg_dofs, lock_feet, plant_offsets, planted_feet,
                             swing_lift)
@@ -498,10 +498,14 @@ def test_motion_reference_interpolates_and_finds_the_feet(humanoid_xml):
 
 
 def _same_reference(a: MotionReference, b: MotionReference, atol: float) -> None:
+    """Everything but the landing times (a stream predicts its own)."""
     for name in ("qpos", "qvel", "qacc", "com", "com_vel", "com_acc", "foot_pos", "foot_vel",
                  "foot_acc", "foot_quat", "foot_angvel", "foot_clearance", "sole_vel",
-                 "sole_point", "sole_up", "sole_corners", "_dq", "_packed"):
+                 "sole_point", "sole_up", "sole_corners", "_dq"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=atol, err_msg=name)
+    sl, _ = a._slices[-1]
+    np.testing.assert_allclose(np.delete(a._packed, np.r_[sl], axis=1),
+                               np.delete(b._packed, np.r_[sl], axis=1), atol=atol)
 
 
 def test_the_floor_lift_moves_the_kinematics_as_recomputing_them_would(humanoid_xml):
@@ -533,6 +537,45 @@ def test_a_stream_reuses_each_frames_kinematics_and_answers_as_a_fresh_window(hu
         MotionReference(load_humanoid(humanoid_xml).model, qpos[:4], fps, feet, like=stream._ref)
 
 
+def test_landings_are_predicted_from_the_streams_earlier_swings():
+    fps = 10.0
+    pred = LandingPredictor(2, fps, default_s=0.25)
+    # Foot 0 swings for 4 frames, twice; foot 1 stands throughout.
+    gait = [True] * 2 + [False] * 4 + [True] * 3 + [False] * 4 + [True] * 2
+    out = np.array([pred.update(np.array([g, True])) for g in gait])
+    assert np.all(out[:, 1] == 0.0) and np.all(out[np.array(gait), 0] == 0.0)
+    # The first swing: nothing learnt yet, the default; the second: 4 frames less those gone.
+    np.testing.assert_allclose(out[2:6, 0], 0.25)
+    np.testing.assert_allclose(out[9:13, 0], [0.4, 0.3, 0.2, 0.1])
+    assert list(pred.swings) == [4, 4]
+    # An overdue foot lands "now"; a swing cut by a jump is not learnt.
+    late = [pred.update(np.array([False, True]))[0] for _ in range(6)]
+    assert late[0] == pytest.approx(0.4) and late[-1] == 0.0
+    pred.restart()
+    pred.update(np.array([True, True]))
+    assert list(pred.swings) == [4, 4]
+
+
+def test_a_stream_gives_the_controller_landing_times_once_it_has_seen_a_step(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 3.0)
+    stream = StreamReference(model, fps, feet, default_landing_s=0.25)
+    whole = MotionReference(model, qpos, fps, feet, RepairConfig(plant_feet=False,
+                                                                 com_shift=False))
+    seen = []
+    for i in range(len(qpos) - 1):
+        stream.push(i / fps, qpos[i], qpos[i + 1])
+        seen.append(stream.at((i + 0.5) / fps).time_to_plant)
+    seen = np.array(seen)
+    assert np.all(seen >= 0) and len(stream.landing.swings) >= 2
+    # After the first steps, the prediction of a swinging foot's landing is within a frame of
+    # the take's own landings, where the default would be four frames off.
+    late = slice(len(seen) // 2, None)
+    truth = 0.5 * (whole.time_to_plant[:-1] + whole.time_to_plant[1:])[late]
+    swing = truth > 0
+    assert np.median(np.abs(seen[late] - truth)[swing]) < 1.0 / fps
+    assert np.median(np.abs(0.25 - truth)[swing]) > 3.0 / fps
+
+
 def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):
     from physics.frames import motion_to_qpos
 
@@ -546,7 +589,7 @@ def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):
     for i in range(5):
         stream.push(i / walk.fps, qpos[i], qpos[i + 1])
     state = stream.at(4.5 / walk.fps)
-    assert state.time_to_plant is None
+    assert state.time_to_plant.shape == (len(feet),)
     # They look ahead of the stream: off for a live one.
     assert not stream.repair.plant_feet
     assert not StreamReference(hum.model, walk.fps, feet, RepairConfig(com_shift=True)).repair.com_shift

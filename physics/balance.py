@@ -732,10 +732,12 @@ class BalanceTracking:
         """The whole reference Motion, placed and anchored as the tracker does it (None for a
         stream)."""
         from physics.frames import motion_to_qpos
+        from physics.tracking import MotionReference as WholeMotion
 
-        motion = getattr(self.tracker.reference, "motion", None)
-        if motion is None:
+        # The tracker's own wrapper of a Motion, not any stream that has a ``motion``.
+        if not isinstance(self.tracker.reference, WholeMotion):
             return None
+        motion = self.tracker.reference.motion
         qpos = motion_to_qpos(self.tracker.layout, motion.rotations, motion.translations,
                               self.tracker.height_offset)
         qpos[:, :3] += self.tracker.anchor_offsets     # the tracker's stance anchoring
@@ -748,16 +750,19 @@ class BalanceTracking:
 
     def start_state(self, time_s: float, qpos: np.ndarray, qvel: np.ndarray):
         """(qpos, qvel) to start or reset the simulation in at ``time_s``: the repaired
-        reference's state for a whole Motion (its velocity only if the tracker's is a motion's,
-        not zero after a jump), the tracker's own for a live stream."""
+        reference's state (its velocity only if the tracker's is a motion's, not zero after a
+        jump), for a live stream its newest frame's; before a stream's first frame the
+        tracker's own. ``qpos`` is the tracker's reference pose, already moved by
+        :attr:`follow` (a reset) or before any following (the start)."""
         if self._reference is None and self._stream is None:
             t0 = time.perf_counter()
             self._build_reference()
             self.tracker.wall_s += time.perf_counter() - t0     # the repair counts as tracking
-        if self._reference is None:
-            q = qpos.copy()
-            q[:3] += self.follow
-            return q, qvel
+        if self._reference is None and self._stream._ref is None:
+            return qpos.copy(), qvel
+        # A stream's newest frame, like a whole take's, is lifted where its feet dip below the
+        # floor: reset onto the pose as given, a foot there starts inside the floor, and the
+        # figure was thrown off and fell again at once.
         state = self.reference_at(time_s)
         # The reference's hinge angles are unwrapped over the take (a joint that spins in a
         # generated walk reaches 4 pi); started there, a joint far outside its range explodes.

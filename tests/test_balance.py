@@ -795,6 +795,41 @@ def test_a_live_stream_is_tracked_through_the_stream_reference(humanoid_xml):
     assert tracker.controller.stats.solves > 0 and root_wrench == 0.0
 
 
+class _Live:
+    """A Motion handed over one pose at a time, as a generator streams them."""
+
+    def __init__(self, motion):
+        self.motion, self.skeleton, self.fps, self.t = motion, motion.skeleton, motion.fps, 0
+
+    def step(self):
+        self.t = min(self.t + 1, self.motion.num_frames - 1)
+        return self.motion.frame(self.t)
+
+
+def test_a_live_stream_resets_a_fallen_walker_where_it_follows_it_once(humanoid_xml):
+    stand = _standing()
+    tracker, _ = _track(humanoid_xml, stand, "balance", 10, reference=_Live(stand))
+    tracker.data.qpos[0] += 0.12                       # stepped off its path ...
+    mujoco.mj_forward(tracker.model, tracker.data)
+    for _ in range(10):
+        tracker.step()
+    follow = tracker.controller.follow.copy()
+    assert follow[0] > 0.08 and tracker.falls == 0     # ... and followed there
+    tracker.data.qpos[2] = 0.3                         # then knocked over, on its side
+    tracker.data.qpos[3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]
+    mujoco.mj_forward(tracker.model, tracker.data)
+    tracker.step()
+    assert tracker.falls == 1
+    # Reset onto the reference moved by the following once (twice, it fell again at once and
+    # the gap doubled at every reset), its feet on the floor.
+    moved = tracker.data.qpos[:2] - tracker._q_ref[:2]
+    np.testing.assert_allclose(moved, tracker.controller.follow[:2], atol=0.01)
+    assert tracker._lowest_sole(tracker.data) > -0.01
+    for _ in range(10):
+        tracker.step()
+    assert tracker.falls == 1
+
+
 def test_controller_refuses_a_model_without_a_free_root():
     m = mujoco.MjModel.from_xml_string(
         "<mujoco><worldbody><body><joint type='hinge'/><geom size='0.1'/></body>"

@@ -415,7 +415,7 @@ def main(argv=None) -> int:
 
     label, motion, model = take_and_model(args.take, args.seconds)
     print(f"take: {label}, {motion.num_frames / 30.0:.1f} s at 30 fps\n")
-    print(f"{'mode':20s} {'real-time x':>12s} {'vs pd':>7s} {'CPU-time x':>11s} {'falls':>6s}")
+    print(f"{'mode':24s} {'real-time x':>12s} {'vs pd':>7s} {'CPU-time x':>11s} {'falls':>6s}")
     runs = [(mode, None) for mode in MODES if mode != "balance"]
     runs += [("balance", i) for i in range(len(rates))] + [("stream", 0)]
     results = {run: run_mode(model, motion, "balance" if run[0] == "stream" else run[0],
@@ -427,7 +427,7 @@ def main(argv=None) -> int:
         label = mode if c is None else f"balance@{c.control_hz:g}/{c.servo_kp:g}/{c.servo_kd:g}"
         if mode == "stream":
             label = f"{label} live"
-        print(f"{label:20s} {r.realtime_factor:12.1f} {r.realtime_factor / pd_rtf:7.2f} "
+        print(f"{label:24s} {r.realtime_factor:12.1f} {r.realtime_factor / pd_rtf:7.2f} "
               f"{r.duration_s / max(tr.cpu_s, 1e-9):11.1f} {r.falls:6d}")
     for i in range(len(rates)):
         result, tracker = results[("balance", i)]

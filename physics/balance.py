@@ -760,9 +760,8 @@ class BalanceTracking:
             self.tracker.wall_s += time.perf_counter() - t0     # the repair counts as tracking
         if self._reference is None and self._stream._ref is None:
             return qpos.copy(), qvel
-        # A stream's newest frame, like a whole take's, is lifted where its feet dip below the
-        # floor: reset onto the pose as given, a foot there starts inside the floor, and the
-        # figure was thrown off and fell again at once.
+        # A stream's newest frame, like a whole take's, is lifted where its planted feet dip
+        # below the floor: reset onto the pose as given, such a foot would start inside it.
         state = self.reference_at(time_s)
         # The reference's hinge angles are unwrapped over the take (a joint that spins in a
         # generated walk reaches 4 pi); started there, a joint far outside its range explodes.

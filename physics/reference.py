@@ -273,10 +273,10 @@ class MotionReference:
     def _raise(self, dz: np.ndarray) -> None:
         """``self.qpos`` raised by dz (T,) m, and its kinematics with it, without recomputing
         them: a vertical translation moves every point of the body by dz and turns nothing, and
-        the free joint's linear velocity (world axes) is every point's linear velocity's share
-        of it, so only heights and vertical velocities change. The same numbers as
-        ``_kinematics()`` to rounding, at a fraction of its cost (the live stream runs this
-        every frame)."""
+        the free joint's linear velocity is in world axes, so its change adds to every point's
+        velocity as it is; only heights and vertical velocities change. The same numbers as
+        ``_kinematics()`` to rounding (a test checks), at a fraction of its cost (a live stream
+        runs this every frame)."""
         T = len(self.qpos)
         self.qpos[:, 2] += dz
         fps = self.fps

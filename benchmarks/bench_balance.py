@@ -207,8 +207,10 @@ def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: floa
            rate: dict | None = None, config: TrackerConfig | None = None):
     """Track ``motion`` with ``force`` (N, MuJoCo frame) on the root for ``length_s`` from
     ``start_s``; the tracker afterwards. ``config``: the TrackerConfig (default
-    ``mode_config(mode, rate, offline=True)``)."""
-    tracker = Tracker(model, motion, config or mode_config(mode, rate, offline=True))
+    ``mode_config(mode, rate, offline=True)``). Mode "live": balance, fed as a stream."""
+    live = mode == "live"
+    tracker = Tracker(model, _Replay(motion) if live else motion,
+                      config or mode_config("balance" if live else mode, rate, offline=True))
     a, b = int(round(start_s * 30)), int(round((start_s + length_s) * 30))
     for i in range(motion.num_frames - 1):
         tracker.data.xfrc_applied[tracker.root_body, :3] = force if a <= i < b else 0.0
@@ -216,21 +218,30 @@ def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: floa
     return tracker
 
 
-def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
+def run_table(takes: list[Path], push: float, rate: dict | None = None,
+              live: bool = False) -> None:
+    """The per-take comparison; ``live`` adds the balance mode fed each take frame by frame as
+    a stream (mode "live")."""
+    modes = MODES + (("live",) if live else ())
     header = (f"{'take':44s} {'mode':8s} {'survival':>9s} {'falls':>5s} {'drift':>5s} "
               f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
               f"{'assist':>6s} {'RT x':>5s} {'path':>5s} {'follow':>6s} {'global':>7s}")
     print(header)
-    rows = {mode: [] for mode in MODES}
-    pushes = {mode: [] for mode in MODES}
+    rows = {mode: [] for mode in modes}
+    pushes = {mode: [] for mode in modes}
     for path in takes:
         motion = read_bvh(path).resample(30.0)
         model = find_model(motion.skeleton) or build_humanoid(motion.skeleton, None, motion)
         model = str(model) if isinstance(model, Path) else model
-        for mode in MODES:
-            tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
-            r = table_row(tracker.run(), tracker)
+        for mode in modes:
+            if mode == "live":
+                tracker = Tracker(model, _Replay(motion), mode_config("balance", rate, offline=True))
+                result = tracker.run(max_frames=motion.num_frames - 1)
+            else:
+                tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
+                result = tracker.run()
+            r = table_row(result, tracker)
             rows[mode].append(r)
             print(f"{path.name[:44]:44s} {mode:8s} {r['survival_s']:5.1f}/{r['duration_s']:<3.0f}"
                   f" {r['falls']:5d} {r['drift']:5d} {r['mpjpe_cm']:6.1f}c "
@@ -241,7 +252,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
                   flush=True)
         if push > 0:
             directions = push_directions(motion)
-            for mode in MODES:
+            for mode in modes:
                 out = []
                 for name, d in directions.items():
                     tr = pushed(model, motion, mode, push * d, rate=rate)
@@ -252,7 +263,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None) -> None:
                 print(f"{'  push %g N x 0.2 s at 1 s' % push:44s} {mode:8s} " + ", ".join(out),
                       flush=True)
     print(f"\nsummary over {len(takes)} take(s):")
-    for mode in MODES:
+    for mode in modes:
         print("  " + summary_line(mode, rows[mode], pushes[mode]))
 
 
@@ -379,6 +390,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs per mode (best is kept)")
     ap.add_argument("--table", type=Path, nargs="+", default=None,
                     help="track these takes whole in every mode and print the comparison")
+    ap.add_argument("--live", action="store_true",
+                    help="with --table: add the balance mode fed each take live, as a stream")
     ap.add_argument("--push", type=float, default=150.0,
                     help="with --table: push force in N (0: no push test)")
     ap.add_argument("--generated", action="store_true",
@@ -410,7 +423,7 @@ def main(argv=None) -> int:
                       not args.unbounded_gains)
         return 0
     if args.table:
-        run_table(args.table, args.push, rates[0])
+        run_table(args.table, args.push, rates[0], args.live)
         return 0
 
     label, motion, model = take_and_model(args.take, args.seconds)

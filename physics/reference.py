@@ -375,8 +375,11 @@ class LandingPredictor:
     not, and without it the balance controller lands every swing foot ``default_s`` ahead and
     takes no early touchdown as a landing. On four generated walks of 20 s tracked as whole
     Motions, dropping the landing times took the falls from 1 to 14, and this prediction from
-    the frames so far brought them back to 2. Until a swing has been seen whole (the start, a
-    jump) it predicts ``default_s``; a foot overdue predicts 0.
+    the frames so far brought them back to 2. Fed live, the 22 recorded walks of
+    benchmarks/results/tracking_table.txt fell 11 times with it and 14 without (14 and 11 of
+    them without a fall); the 26 generated walks of bench_balance.py --generated, whose swings
+    are less regular, 342 and 312 times (2 and 1 without a fall). Until a swing has been seen
+    whole (the start, a jump) it predicts ``default_s``; a foot overdue predicts 0.
     """
 
     def __init__(self, n_feet: int, fps: float, default_s: float, memory: int = 4):

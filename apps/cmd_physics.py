@@ -96,6 +96,10 @@ def register(subparsers) -> None:
     g.add_argument("--signature", default="neutral", help="signature weights NAME:W,...")
     g.add_argument("--function", default="walk", help="function weights NAME:W,... (walk, run)")
     g.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    g.add_argument("--lookahead", type=int, default=2, metavar="FRAMES",
+                   help="with --balance: frames the generator runs ahead of the figure so the "
+                        "controller sees them coming (BalanceConfig.stream_lookahead; default 2, "
+                        "0: none)")
     g.add_argument("--clamp", action="store_true",
                    help="clamp out-of-range descriptor values instead of refusing them")
     add_sampling_options(g)
@@ -193,6 +197,8 @@ def run_track(args) -> int:
         if getattr(args, flag) and not args.balance:
             raise UserError(f"--{flag.replace('_', '-')} is a balance-mode repair: give "
                             "--balance")
+    if not 0 <= args.lookahead <= 30:
+        raise UserError(f"--lookahead must be 0 to 30 frames, got {args.lookahead}")
     config = TrackerConfig(mode="balance" if args.balance else "assist" if args.assist else "pd",
                            feedforward=not args.no_feedforward, gain_scale=args.gain_scale,
                            swing_clearance=TrackerConfig.swing_clearance
@@ -200,6 +206,10 @@ def run_track(args) -> int:
                            repair=RepairConfig(plant_feet=not args.no_plant_feet,
                                                com_shift=not args.no_com_shift),
                            anchor_stance=False if args.no_anchor else None)
+    if args.balance and args.generate:
+        # A generator can run ahead of the figure (a viewer's per-frame target cannot).
+        from physics.balance import BalanceConfig
+        config.balance = BalanceConfig(stream_lookahead=args.lookahead)
     source, reference, skeleton, shape = _reference(args)
     model = _model(args, skeleton, shape)
     t0 = time.perf_counter()
@@ -217,6 +227,8 @@ def run_track(args) -> int:
         doc["repair"] = None if applied is None else asdict(applied)
     if args.generate:
         doc["generator"] = reference.generator.config.to_dict()
+        if args.balance:
+            doc["stream_lookahead"] = args.lookahead
     if args.json is not None:
         tmp = args.json.with_name(args.json.name + ".tmp")
         tmp.write_text(json.dumps(doc, indent=1))

@@ -70,6 +70,7 @@ AIM = 10.0
 
 
 FOOT_LOCK = False    # --foot-lock: the balance mode's reference repair holds planted feet
+LOOKAHEAD = 0        # --lookahead: frames a live stream runs ahead (BalanceConfig.stream_lookahead)
 
 
 def parse_rate(text: str) -> dict:
@@ -88,9 +89,10 @@ def mode_config(mode: str, rate: dict | None = None, offline: bool = False) -> T
     ``offline``: no QP time limit, so that survival does not depend on the machine's load (the
     limit's PD fallback is a real-time safeguard; the tables run offline, as the report does)."""
     cfg = TrackerConfig(mode=mode)
-    if mode == "balance" and (rate or offline):
+    if mode == "balance" and (rate or offline or LOOKAHEAD):
         cfg.balance = BalanceConfig(**(rate or {}), **({"solve_timeout_s": math.inf}
-                                                        if offline else {}))
+                                                        if offline else {}),
+                                    stream_lookahead=LOOKAHEAD)
     if mode == "balance" and FOOT_LOCK:
         cfg.repair = RepairConfig(foot_lock=True)
     return cfg
@@ -390,6 +392,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs per mode (best is kept)")
     ap.add_argument("--table", type=Path, nargs="+", default=None,
                     help="track these takes whole in every mode and print the comparison")
+    ap.add_argument("--lookahead", type=int, default=0, metavar="FRAMES",
+                    help="live streams (--stream, --live, the speed run's live row) run this many "
+                         "frames ahead of the figure (BalanceConfig.stream_lookahead; default 0)")
     ap.add_argument("--live", action="store_true",
                     help="with --table: add the balance mode fed each take live, as a stream")
     ap.add_argument("--push", type=float, default=150.0,
@@ -410,8 +415,11 @@ def main(argv=None) -> int:
     ap.add_argument("--unbounded-gains", action="store_true",
                     help="with --generated: GeneratorConfig(bound_gains=False)")
     args = ap.parse_args(argv)
-    global FOOT_LOCK
+    global FOOT_LOCK, LOOKAHEAD
     FOOT_LOCK = args.foot_lock
+    if not 0 <= args.lookahead <= 30:
+        ap.error(f"--lookahead must be 0 to 30 frames, got {args.lookahead}")
+    LOOKAHEAD = args.lookahead
     logging.basicConfig(level=logging.WARNING)
     limit_blas_threads(1)
     try:

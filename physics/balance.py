@@ -153,6 +153,15 @@ class BalanceConfig:
     # per step measured worse: 49 and 24 of the 66 runs without a fall, 232 and 368 falls.
     follow_stance: bool = True
     follow_rate: float = 1.0
+    # A live stream's frames the controller takes ahead of the one simulated (Tracker.peek):
+    # its reference then differentiates across the present frame and sees landings coming, and
+    # the stream runs that many frames ahead of the figure. Only for a stream that can run
+    # ahead (a generator: walknet track --generate takes 2); one that hands over the frame it
+    # made this frame (the viewer's) would repeat it. Fed live, the 22 recorded walks of
+    # tracking_table.txt fell 11, 10, 8, 10 and 12 times at 0, 1, 2, 4 and 8 frames (14, 16,
+    # 17, 17 and 16 of 22 without a fall), the 26 generated walks of bench_balance.py
+    # --generated 342, 264, 269, 239 and 257 times.
+    stream_lookahead: int = 0
     solver: str = "daqp"
     solve_timeout_s: float = 0.05
     # BLAS threads for the whole process (see limit_blas_threads); None leaves BLAS alone.
@@ -163,6 +172,9 @@ class BalanceConfig:
             raise ValueError(f"control_hz must be positive, got {self.control_hz}")
         if self.sides < 3:
             raise ValueError(f"a friction pyramid needs at least 3 sides, got {self.sides}")
+        if not (isinstance(self.stream_lookahead, int) and 0 <= self.stream_lookahead <= 30):
+            raise ValueError(f"stream_lookahead must be an integer number of frames in [0, 30], "
+                             f"got {self.stream_lookahead!r}")
         if not 0 < self.friction:
             raise ValueError(f"friction must be positive, got {self.friction}")
         if self.max_contacts < 1:
@@ -717,6 +729,7 @@ class BalanceTracking:
         self._sub = 0
         self._frame_t = 0.0
         self._follow_rate = cfg.follow_rate if cfg.follow_stance else 0.0
+        self._lookahead = cfg.stream_lookahead
         # (3,) metres the reference is moved by following the stance (x, y; z stays 0).
         self.follow = np.zeros(3)
 
@@ -784,7 +797,8 @@ class BalanceTracking:
         if self._reference is None and self._stream is None:   # a mode set after the start
             self._build_reference()
         if self._stream is not None:
-            self._stream.push(self._frame_t, q_from, q_to)
+            ahead = tr.peek(self._lookahead) if self._lookahead else ()
+            self._stream.push(self._frame_t, q_from, q_to, ahead)
         self._i = 0
         self._follow_stance()
 

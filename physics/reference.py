@@ -452,8 +452,12 @@ class StreamReference:
         self.landing = LandingPredictor(len(feet), fps, default_landing_s)
         self._to_plant: list[np.ndarray] = []       # per frame of the window, as predicted
 
-    def push(self, time_s: float, q_from: np.ndarray, q_to: np.ndarray) -> None:
-        """The frame starting at ``time_s`` goes from ``q_from`` to ``q_to``."""
+    def push(self, time_s: float, q_from: np.ndarray, q_to: np.ndarray,
+             ahead: list[np.ndarray] | tuple = ()) -> None:
+        """The frame starting at ``time_s`` goes from ``q_from`` to ``q_to``; ``ahead``: the
+        stream's frames after ``q_to`` where the caller has them already (see
+        ``BalanceConfig.stream_lookahead``): the window then differentiates across ``q_to``
+        and sees the landings within them."""
         jump = not self._frames or not np.allclose(self._frames[-1], q_from)
         if jump:
             self._frames = [q_from.copy()]          # first frame, or a jump (a reset)
@@ -461,16 +465,25 @@ class StreamReference:
         self._frames.append(q_to.copy())
         self._frames = self._frames[-self.window:]
         self._t0 = time_s - (len(self._frames) - 2) / self.fps
-        frames = np.array(self._frames)
+        ahead = [np.asarray(q, dtype=float) for q in ahead]
+        frames = np.array(self._frames + ahead)
         self._ref = ref = MotionReference(self.model, frames, self.fps, self.feet, self.repair,
                                           pose_cache=self._poses, like=self._ref)
         # Each frame's landing times as predicted when it was the newest, so that they do not
-        # change under the controller (a frame's planting is judged once, causally).
+        # change under the controller (a frame's planting is judged once, causally); a landing
+        # within the frames ahead is known, not predicted.
+        now = len(self._frames) - 1
         if jump:
             self._to_plant = [self.landing.update(ref._planted[0])]
-        self._to_plant.append(self.landing.update(ref._planted[-1]))
-        self._to_plant = self._to_plant[-len(frames):]
-        ref.set_time_to_plant(np.array(self._to_plant))
+        predicted = self.landing.update(ref._planted[now])
+        if ahead:
+            horizon = len(ahead) / self.fps
+            seen = ref.time_to_plant[now]
+            predicted = np.where(seen < horizon - 1e-9, seen, np.maximum(predicted, horizon))
+        self._to_plant.append(predicted)
+        self._to_plant = self._to_plant[-len(self._frames):]
+        ref.set_time_to_plant(np.concatenate([np.array(self._to_plant),
+                                              ref.time_to_plant[now + 1:]]))
         keep = {q.tobytes() for q in frames}
         for key in [k for k in self._poses if k not in keep]:
             del self._poses[key]

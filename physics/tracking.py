@@ -64,7 +64,9 @@ the reference so moved, and both offsets are reported beside them.
 from __future__ import annotations
 
 import copy
+import itertools
 import logging
+from collections import deque
 import math
 import time
 from dataclasses import dataclass, replace
@@ -540,6 +542,8 @@ class Tracker:
         self._warnings = 0
 
         self._consumed = 0    # reference frames taken so far
+        # Frames taken ahead of the one simulated (peek), with their qpos, in order.
+        self._ahead: deque = deque()
         # A Motion's frames as qpos, converted at once (see _target_qpos); placed below.
         self._targets = None
         if isinstance(self.reference, MotionReference):
@@ -643,11 +647,21 @@ class Tracker:
     def _advance(self) -> None:
         """:meth:`step` without building the simulated Pose (``run`` converts all at the end)."""
         pending, self._pending = self._pending, None
-        target = pending if pending is not None else self._next_pose()
+        ahead = self._ahead.popleft() if pending is None and self._ahead else None
+        if pending is not None:
+            target = pending
+        elif ahead is not None:
+            target = ahead[0]
+        else:
+            target = self._next_pose()
         t0 = time.perf_counter()
         q_from = self._q_ref
-        q_to = (self._pending_q if pending is not None
-                else self._target_qpos(target, self._consumed - 1))
+        if pending is not None:
+            q_to = self._pending_q
+        elif ahead is not None:
+            q_to = ahead[1].copy()
+        else:
+            q_to = self._target_qpos(target, self._consumed - 1)
         lift = 0.0
         if self._clearance is not None:
             q_to, lifts = self._clearance(q_from, q_to, self.config.fps)
@@ -775,6 +789,19 @@ class Tracker:
                 self.model, self.layout.sole_geoms,
                 replace(base, lift_gain=0.0, min_clearance=self.config.swing_clearance))
         return self._clearance_repair
+
+    def peek(self, n: int) -> list[np.ndarray]:
+        """The qpos of up to ``n`` reference frames after the one being simulated, taken from
+        the reference now (fewer where a finite one ends) and simulated in turn later: a
+        controller looks ahead of a live stream with them, at the price of the stream running
+        ``n`` frames ahead of the figure. Converted, placed and anchored as every frame is."""
+        while len(self._ahead) < n:
+            try:
+                pose = self._next_pose()
+            except EndOfReference:
+                break
+            self._ahead.append((pose, self._target_qpos(pose, self._consumed - 1)))
+        return [q.copy() for _, q in itertools.islice(self._ahead, n)]
 
     def _next_pose(self) -> Pose:
         pose = self.reference.step()

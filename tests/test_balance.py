@@ -830,6 +830,47 @@ def test_a_live_stream_resets_a_fallen_walker_where_it_follows_it_once(humanoid_
     assert tracker.falls == 1
 
 
+def test_a_stream_that_runs_ahead_is_differentiated_across_the_present_frame(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
+    plain, ahead = StreamReference(model, fps, feet), StreamReference(model, fps, feet)
+    whole = MotionReference(model, qpos, fps, feet, RepairConfig(plant_feet=False,
+                                                                 com_shift=False))
+    n = 3
+    for i in range(20):
+        plain.push(i / fps, qpos[i], qpos[i + 1])
+        ahead.push(i / fps, qpos[i], qpos[i + 1], [qpos[i + 2 + k] for k in range(n)])
+    t = 20 / fps           # the end of the present frame (qpos[20])
+    # Seen ahead, the present frame's velocity is the whole take's central difference; without,
+    # a one-sided one.
+    err_ahead = np.abs(ahead.at(t).qvel - whole.at(t).qvel).max()
+    err_plain = np.abs(plain.at(t).qvel - whole.at(t).qvel).max()
+    assert err_ahead < 1e-9 < err_plain
+
+
+def test_the_tracker_takes_frames_ahead_once_each_and_simulates_them_in_turn(humanoid_xml):
+    walk = make_walk(seconds=1.5)
+
+    def run(lookahead):
+        live = _Live(walk)
+        cfg = TrackerConfig(mode="balance",
+                            balance=BalanceConfig(solve_timeout_s=10.0,
+                                                  stream_lookahead=lookahead))
+        tracker = Tracker(humanoid_xml, live, cfg)
+        targets = []
+        for _ in range(15):
+            tracker.step()
+            targets.append(tracker._q_ref.copy())
+        return tracker, live, targets
+
+    tracker, live, targets = run(2)
+    assert live.t == 1 + 15 + 2            # the first pair, 15 frames, 2 ahead: each taken once
+    _, _, plain = run(0)
+    # The frames simulated are the stream's, in order, whatever was taken ahead.
+    np.testing.assert_allclose(np.array(targets), np.array(plain), atol=1e-12)
+    with pytest.raises(ValueError, match="stream_lookahead"):
+        BalanceConfig(stream_lookahead=-1)
+
+
 def test_controller_refuses_a_model_without_a_free_root():
     m = mujoco.MjModel.from_xml_string(
         "<mujoco><worldbody><body><joint type='hinge'/><geom size='0.1'/></body>"

@@ -101,6 +101,8 @@ def test_track_a_live_generator(tmp_path, capsys):
     doc = run_json(["--generate", "--seconds", "0.5", "--checkpoint", str(ckpt),
                     "--model", str(model), "--balance"], tmp_path, capsys)
     assert doc["repair"]["plant_feet"] is False and doc["repair"]["foot_lock"] is False
+    # The generator runs two frames ahead of the figure, so the controller sees them coming.
+    assert doc["stream_lookahead"] == 2 and doc["frames"] == 16
 
 
 @pytest.mark.parametrize("args, message", [
@@ -114,6 +116,8 @@ def test_track_a_live_generator(tmp_path, capsys):
     (["WALK", "--json", "x.json", "--no-plant-feet"], "give --balance"),
     (["WALK", "--json", "x.json", "--no-com-shift"], "give --balance"),
     (["WALK", "--json", "x.json", "--no-anchor"], "give --balance"),
+    (["--generate", "--seconds", "1", "--json", "x.json", "--lookahead", "-1"],
+     "--lookahead must be"),
 ])
 def test_track_refuses_bad_requests_in_one_line(take, tmp_path, capsys, args, message):
     args = [str(take) if a == "WALK" else str(tmp_path / a) if a.endswith((".json", ".xml", ".bvh"))

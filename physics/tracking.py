@@ -66,9 +66,9 @@ from __future__ import annotations
 import copy
 import itertools
 import logging
-from collections import deque
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Callable, Protocol
 

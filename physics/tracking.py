@@ -577,17 +577,11 @@ class Tracker:
                 q0 = self._anchor(q0, self.config.fps)
                 self._anchor_offsets.append(self._anchor.offset.copy())
         self._q_ref, self._template = q0, first
-        # The first frame's velocity needs the second frame; it is kept, with its qpos, for the
-        # first step.
-        self._pending: Pose | None = None
-        self._pending_q: np.ndarray | None = None
+        # The first frame's velocity needs the second frame: taken ahead, for the first step.
         v0 = np.zeros(self.model.nv)
-        try:
-            self._pending = self._next_pose()
-            self._pending_q = self._target_qpos(self._pending, 1)
-            v0 = self._velocity(q0, self._pending_q)
-        except EndOfReference:
-            pass
+        second = self.peek(1)
+        if second:
+            v0 = self._velocity(q0, second[0])
         self._reset_to(*self._start_state(0.0, q0, v0))
 
     # ---- public -----------------------------------------------------------------------------
@@ -646,22 +640,11 @@ class Tracker:
 
     def _advance(self) -> None:
         """:meth:`step` without building the simulated Pose (``run`` converts all at the end)."""
-        pending, self._pending = self._pending, None
-        ahead = self._ahead.popleft() if pending is None and self._ahead else None
-        if pending is not None:
-            target = pending
-        elif ahead is not None:
-            target = ahead[0]
-        else:
-            target = self._next_pose()
+        ahead = self._ahead.popleft() if self._ahead else None
+        target = ahead[0] if ahead is not None else self._next_pose()
         t0 = time.perf_counter()
         q_from = self._q_ref
-        if pending is not None:
-            q_to = self._pending_q
-        elif ahead is not None:
-            q_to = ahead[1].copy()
-        else:
-            q_to = self._target_qpos(target, self._consumed - 1)
+        q_to = ahead[1] if ahead is not None else self._target_qpos(target, self._consumed - 1)
         lift = 0.0
         if self._clearance is not None:
             q_to, lifts = self._clearance(q_from, q_to, self.config.fps)

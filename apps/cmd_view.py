@@ -91,12 +91,12 @@ def build_session(args):
         raise UserError(f"no model at {path}: pass --checkpoint, or train one with `walknet train`")
     if args.crowd < 1:
         raise UserError(f"--crowd must be at least 1, got {args.crowd}")
+    if args.balance and args.pd:
+        raise UserError("--balance and --pd are two tracking modes: pick one")
     checkpoint = Checkpoint.load(path)
     table = checkpoint.table
     timeline = Timeline.load(args.script, table) if args.script else None
     source = BatchGenerator(checkpoint, args.crowd, rng=args.seed)
-    if args.balance and args.pd:
-        raise UserError("--balance and --pd are two tracking modes: pick one")
     controls = Controls(table=table, physics=not args.no_physics, assist=not args.pd,
                         balance=args.balance,
                         ghost=not args.no_ghost, follow_path=args.follow,

@@ -6,7 +6,8 @@
    mode, simulated seconds per wall second (best of ``--repeats``), and balance's ratio to PD's;
    the aim is 10x real time with the solver included. The "live" row is the balance mode fed
    the same take frame by frame, as a generator's stream (``physics.reference.StreamReference``:
-   no lookahead, so no planting or centre-of-mass repair, and a reference rebuilt each frame).
+   no planting or centre-of-mass repair, a reference rebuilt each frame, and ``--lookahead``
+   frames taken ahead of the figure, none by default).
 2. Inside balance mode: the QP solve time per control step (mean, 95th percentile, max), solves
    per simulated second, and the share of the run they take.
 3. The condensed QP on one recorded controller state, solver against solver (casadi plugins):

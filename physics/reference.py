@@ -375,7 +375,7 @@ class LandingPredictor:
     not, and without it the balance controller lands every swing foot ``default_s`` ahead and
     takes no early touchdown as a landing. On four generated walks of 20 s tracked as whole
     Motions, dropping the landing times took the falls from 1 to 14, and this prediction from
-    the frames so far brought them back to 2. Fed live, the 22 recorded walks of
+    the frames so far brought them back to 2. Fed live with no lookahead, the 22 recorded walks of
     benchmarks/results/tracking_table.txt fell 11 times with it and 14 without (14 and 11 of
     them without a fall); the 26 generated walks of bench_balance.py --generated, whose swings
     are less regular, 342 and 312 times (2 and 1 without a fall). Until a swing has been seen
@@ -419,11 +419,13 @@ class LandingPredictor:
 
 
 class StreamReference:
-    """Reference states from a live pose stream, one frame of lookahead.
+    """Reference states from a live pose stream.
 
-    The tracker hands each frame's start and end qpos; the last ``window`` frames are kept and
-    a :class:`MotionReference` over them answers queries between the last two (derivatives
-    there are one-sided at the newest frame). When feet will land is predicted from the
+    The tracker hands each frame's start and end qpos, and the frames after it that it has
+    taken already (``push``'s ``ahead``, BalanceConfig.stream_lookahead); the last ``window``
+    frames are kept and a :class:`MotionReference` over them and those ahead answers queries
+    within the present frame (derivatives there are one-sided at its end when nothing is
+    ahead). When feet will land is seen in the frames ahead, or else predicted from the
     stream's earlier swings (:class:`LandingPredictor`; ``default_landing_s`` before any).
     """
 

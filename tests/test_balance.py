@@ -776,25 +776,6 @@ def test_solver_failures_fall_back_to_pd_with_a_warning_and_are_counted(humanoid
     assert np.all(np.isfinite(tracker.data.qpos))
 
 
-def test_a_live_stream_is_tracked_through_the_stream_reference(humanoid_xml):
-    walk = make_walk(seconds=1.0)
-
-    class Stream:                      # a generator-like source: poses one at a time
-        skeleton = walk.skeleton
-        fps = walk.fps
-
-        def __init__(self):
-            self.t = 0
-
-        def step(self):
-            self.t = min(self.t + 1, walk.num_frames - 1)
-            return walk.frame(self.t)
-
-    tracker, root_wrench = _track(humanoid_xml, walk, "balance", 12, reference=Stream())
-    assert tracker.controller._stream is not None
-    assert tracker.controller.stats.solves > 0 and root_wrench == 0.0
-
-
 class _Live:
     """A Motion handed over one pose at a time, as a generator streams them."""
 
@@ -804,6 +785,13 @@ class _Live:
     def step(self):
         self.t = min(self.t + 1, self.motion.num_frames - 1)
         return self.motion.frame(self.t)
+
+
+def test_a_live_stream_is_tracked_through_the_stream_reference(humanoid_xml):
+    walk = make_walk(seconds=1.0)
+    tracker, root_wrench = _track(humanoid_xml, walk, "balance", 12, reference=_Live(walk))
+    assert tracker.controller._stream is not None
+    assert tracker.controller.stats.solves > 0 and root_wrench == 0.0
 
 
 def test_a_live_stream_resets_a_fallen_walker_where_it_follows_it_once(humanoid_xml):

@@ -57,7 +57,11 @@ class GeneratorConfig:
                    (``benchmarks/results/generation.txt``), and 1 is the fewest that
                    still samples the hidden units, so that different seeds give different walks
                    and a crowd does not move in lockstep; each iteration costs two small matrix
-                   products.
+                   products. Under the whole ``walknet eval`` (benchmarks/results/eval_gibbs.txt)
+                   2, 5 and 10 iterations keep 69, 70 and 72 of the 80 ten-minute corners stable
+                   against 68 at 1 (65 at 0, where arousal recognition fails), and no other
+                   check changes by more than one feature or 0.03: no check flips, so the
+                   cheapest sampling setting stays.
     sample_hidden: sample the hidden units in those iterations (False: all mean-field, a
                    deterministic walk whatever the seed).
     runaway_rms:   a frame whose RMS over its normalised features exceeds this is a runaway

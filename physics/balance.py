@@ -267,9 +267,14 @@ def pyramid_basis(normal: np.ndarray, mu: float, sides: int = 4) -> np.ndarray:
 
 def pyramid_basis_batch(normals: np.ndarray, mu: float, sides: int = 4) -> np.ndarray:
     """(n, 3, sides) :func:`pyramid_basis` for each of ``normals`` (n, 3)."""
-    n = np.asarray(normals, dtype=float).reshape(-1, 3)
+    n = np.round(np.asarray(normals, dtype=float).reshape(-1, 3), 9)
     out = np.empty((len(n), 3, sides))
-    for i, x in enumerate(np.round(n, 9)):
+    if len(n) and (n == n[0]).all():
+        # One normal for all (a flat floor): one lookup.
+        out[:] = _cached_basis(float(n[0, 0]), float(n[0, 1]), float(n[0, 2]), float(mu),
+                               int(sides))
+        return out
+    for i, x in enumerate(n):
         out[i] = _cached_basis(float(x[0]), float(x[1]), float(x[2]), float(mu), int(sides))
     return out
 

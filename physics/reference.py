@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -96,9 +97,10 @@ class MotionReference:
                                    int)
             self._root = int(model.jnt_bodyid[0])
             self._data = mujoco.MjData(model)
+            self._layout = self._pose_layout()
         else:
             for name in ("_foot_geoms", "_sole_geom", "_legs", "_toes", "_flatten",
-                         "_floor_geoms", "_boxes", "_root", "_data"):
+                         "_floor_geoms", "_boxes", "_root", "_data", "_layout"):
                 setattr(self, name, getattr(like, name))
         # qpos bytes -> _pose(qpos), for a caller that passes the same poses again (a live
         # stream's window); None: nothing kept.
@@ -217,7 +219,7 @@ class MotionReference:
         for t in range(T):
             t0, t1 = max(t - 1, 0), min(t + 1, T - 1)
             mujoco.mj_differentiatePos(model, self.qvel[t], (t1 - t0) / fps, qpos[t0], qpos[t1])
-        self.qacc = np.gradient(self.qvel, 1.0 / fps, axis=0)
+        self.qacc = _gradient(self.qvel, 1.0 / fps)
         # Frame-to-frame steps on the configuration manifold, for interpolation.
         self._dq = np.zeros((T - 1, nv))
         for t in range(T - 1):
@@ -232,8 +234,12 @@ class MotionReference:
                 if cache is not None:
                     cache[key] = pose
             poses.append(pose)
+        # One stack of the poses' flat vectors, cut into (T, ...) views: eleven stacks of small
+        # arrays were a sixth of a live stream's reference cost.
+        table = np.stack(poses)
         (self.com, self.foot_pos, self.foot_quat, self.sole_up, self.toe_up, self.foot_clearance,
-         self.sole_point, box_pos, box_mat, J_foot, J_sole) = (np.stack(x) for x in zip(*poses))
+         self.sole_point, box_pos, box_mat, J_foot, J_sole) = (
+            table[:, a:b].reshape((T,) + shape) for a, b, shape in self._layout)
         vel = np.einsum("tfin,tn->tfi", J_foot, self.qvel)              # (T, F, 6)
         self.foot_vel, self.foot_angvel = vel[..., :3], vel[..., 3:]
         self.sole_vel = np.einsum("tfin,tn->tfi", J_sole, self.qvel)    # (T, F, 3)
@@ -243,32 +249,46 @@ class MotionReference:
         if derive:
             self._derived()
 
-    def _pose(self, q: np.ndarray) -> tuple:
-        """What the kinematics of one pose q (nq,) give, whatever its neighbours: centre of mass
-        (3,); per foot (F) its body's position (3) and quaternion (4), its sole's and toe's up
-        axes (3), its lowest point's clearance and position (3); the sole boxes' positions (B, 3)
-        and orientations (B, 9); the foot bodies' Jacobians (F, 6, nv) and their lowest points'
-        (F, 3, nv), which turn the frame's velocity into theirs."""
-        model, d, nv = self.model, self._data, self.model.nv
-        F = len(self.feet)
+    def _pose_layout(self) -> list:
+        """(start, end, shape) of each part of :meth:`_pose`'s vector, in its order (computed
+        once, ``self._layout``)."""
+        F, nv, B = len(self.feet), self.model.nv, len(self._boxes)
+        shapes = [(3,), (F, 3), (F, 4), (F, 3), (F, 3), (F,), (F, 3), (B, 3), (B, 9),
+                  (F, 6, nv), (F, 3, nv)]
+        out, i = [], 0
+        for shape in shapes:
+            n = math.prod(shape)
+            out.append((i, i + n, shape))
+            i += n
+        return out
+
+    def _pose(self, q: np.ndarray) -> np.ndarray:
+        """What the kinematics of one pose q (nq,) give, whatever its neighbours, as one flat
+        vector (:meth:`_pose_layout`): centre of mass (3,); per foot (F) its body's position (3)
+        and quaternion (4), its sole's and toe's up axes (3), its lowest point's clearance and
+        position (3); the sole boxes' positions (B, 3) and orientations (B, 9); the foot bodies'
+        Jacobians (F, 6, nv) and their lowest points' (F, 3, nv), which turn the frame's
+        velocity into theirs."""
+        model, d, layout = self.model, self._data, self._layout
+        out = np.zeros(layout[-1][1])
+        (com, foot_pos, foot_quat, sole_up, toe_up, lowest, point, box_pos, box_mat, J_foot,
+         J_sole) = (out[a:b].reshape(shape) for a, b, shape in layout)
         d.qpos[:] = q
         mujoco.mj_kinematics(model, d)
         mujoco.mj_comPos(model, d)
-        com = d.subtree_com[self._root].copy()
-        foot_pos, foot_quat = d.xpos[self.feet].copy(), d.xquat[self.feet].copy()
+        com[:] = d.subtree_com[self._root]
+        foot_pos[:], foot_quat[:] = d.xpos[self.feet], d.xquat[self.feet]
         # The sole's normal: the foot box's own z axis (physics/bodyplan.py builds it flat in
         # the mean stance pose).
-        sole_up = d.geom_xmat[self._sole_geom][:, [2, 5, 8]].copy()
-        toe_up = (d.geom_xmat[[t[2] for t in self._toes]][:, [2, 5, 8]].copy() if self._toes
-                  else np.zeros((F, 3)))
-        lowest, point = np.zeros(F), np.zeros((F, 3))
-        J_foot, J_sole = np.zeros((F, 6, nv)), np.zeros((F, 3, nv))
+        sole_up[:] = d.geom_xmat[self._sole_geom][:, [2, 5, 8]]
+        if self._toes:
+            toe_up[:] = d.geom_xmat[[t[2] for t in self._toes]][:, [2, 5, 8]]
         for f, b in enumerate(self.feet):
             mujoco.mj_jacBody(model, d, J_foot[f, :3], J_foot[f, 3:], b)
             lowest[f], g, point[f] = clearance(model, d, self._foot_geoms[f], self._floor_geoms)
             mujoco.mj_jac(model, d, J_sole[f], None, point[f], model.geom_bodyid[g])
-        return (com, foot_pos, foot_quat, sole_up, toe_up, lowest, point,
-                d.geom_xpos[self._boxes].copy(), d.geom_xmat[self._boxes].copy(), J_foot, J_sole)
+        box_pos[:], box_mat[:] = d.geom_xpos[self._boxes], d.geom_xmat[self._boxes]
+        return out
 
     def _raise(self, dz: np.ndarray) -> None:
         """``self.qpos`` raised by dz (T,) m, and its kinematics with it, without recomputing
@@ -284,7 +304,7 @@ class MotionReference:
         t0, t1 = np.maximum(idx - 1, 0), np.minimum(idx + 1, T - 1)
         dvz = (dz[t1] - dz[t0]) * fps / np.maximum(t1 - t0, 1)
         self.qvel[:, 2] += dvz
-        self.qacc = np.gradient(self.qvel, 1.0 / fps, axis=0)
+        self.qacc = _gradient(self.qvel, 1.0 / fps)
         self._dq[:, 2] += np.diff(dz)
         self.com[:, 2] += dz
         self.foot_pos[..., 2] += dz[:, None]
@@ -301,10 +321,10 @@ class MotionReference:
         planted, and the interpolation table."""
         T, F, fps = len(self.qpos), len(self.feet), self.fps
         dt = 1.0 / fps
-        self.com_vel = np.gradient(self.com, dt, axis=0)
-        self.com_acc = np.gradient(self.com_vel, dt, axis=0)
-        self.foot_acc = np.gradient(self.foot_vel, dt, axis=0)
-        self.foot_angacc = np.gradient(self.foot_angvel, dt, axis=0)
+        self.com_vel = _gradient(self.com, dt)
+        self.com_acc = _gradient(self.com_vel, dt)
+        self.foot_acc = _gradient(self.foot_vel, dt)
+        self.foot_angacc = _gradient(self.foot_angvel, dt)
         self.duration = (T - 1) / fps
         # Seconds until each foot is next planted (0 while planted; the take's end if never).
         repair = self.repair
@@ -324,7 +344,7 @@ class MotionReference:
         self._packed = np.concatenate([x.reshape(T, -1) for x in parts], axis=1)
         self._slices, i = [], 0
         for x in parts:
-            n = int(np.prod(x.shape[1:]))
+            n = math.prod(x.shape[1:])
             self._slices.append((slice(i, i + n), x.shape[1:]))
             i += n
 
@@ -354,6 +374,17 @@ class MotionReference:
         return ReferenceState(q, qvel, qacc, com, com_vel, com_acc, foot_pos, foot_vel, foot_acc,
                               quat, foot_angvel, foot_angacc, clearance, sole_vel,
                               None if self.time_to_plant is None else to_plant)
+
+
+def _gradient(f: np.ndarray, dt: float) -> np.ndarray:
+    """``np.gradient(f, dt, axis=0)`` for (T >= 2, ...) arrays: the same formulas in the same
+    order (central differences inside, one-sided at the ends), so the same numbers, without its
+    argument handling, which was most of its cost on a live stream's windows of a few frames."""
+    out = np.empty_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dt)
+    out[0] = (f[1] - f[0]) / dt
+    out[-1] = (f[-1] - f[-2]) / dt
+    return out
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
@@ -460,7 +491,9 @@ class StreamReference:
         stream's frames after ``q_to`` where the caller has them already (see
         ``BalanceConfig.stream_lookahead``): the window then differentiates across ``q_to``
         and sees the landings within them."""
-        jump = not self._frames or not np.allclose(self._frames[-1], q_from)
+        # np.allclose's test (rtol 1e-5, atol 1e-8) written out: the call cost a tenth of a push.
+        jump = not self._frames or not bool(np.all(
+            np.abs(self._frames[-1] - q_from) <= 1e-8 + 1e-5 * np.abs(q_from)))
         if jump:
             self._frames = [q_from.copy()]          # first frame, or a jump (a reset)
             self.landing.restart()

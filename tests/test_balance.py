@@ -521,6 +521,31 @@ def test_the_floor_lift_moves_the_kinematics_as_recomputing_them_would(humanoid_
     _same_reference(lifted, direct, atol=1e-9)
 
 
+def test_reference_derivatives_are_numpys_central_differences_exactly(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 1.0)
+    ref = MotionReference(model, qpos, fps, feet)
+    dt = 1.0 / fps
+    for d, f in (("qacc", "qvel"), ("com_vel", "com"), ("com_acc", "com_vel"),
+                 ("foot_acc", "foot_vel"), ("foot_angacc", "foot_angvel")):
+        np.testing.assert_array_equal(getattr(ref, d), np.gradient(getattr(ref, f), dt, axis=0),
+                                      err_msg=d)
+    two = MotionReference(model, qpos[:2], fps, feet)       # one-sided at both ends
+    np.testing.assert_array_equal(two.com_vel, np.gradient(two.com, dt, axis=0))
+
+
+def test_a_stream_tells_a_continuation_from_a_jump(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 1.0)
+    stream = StreamReference(model, fps, feet)
+    for i in range(4):
+        stream.push(i / fps, qpos[i], qpos[i + 1])
+    assert len(stream._frames) == 5
+    # A start frame within rounding of the last one continues the window ...
+    stream.push(4 / fps, qpos[4] * (1 + 1e-9), qpos[5])
+    assert len(stream._frames) == 6
+    # ... one elsewhere (a reset) starts a new one.
+    stream.push(5 / fps, qpos[0], qpos[1])
+    assert len(stream._frames) == 2
+
 def test_a_stream_reuses_each_frames_kinematics_and_answers_as_a_fresh_window(humanoid_xml):
     model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
     stream = StreamReference(model, fps, feet)

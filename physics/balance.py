@@ -103,8 +103,15 @@ class BalanceConfig:
     # Stance contacts: acceleration that cancels slip.
     slip_kd: float = 1.241903
     w_contact: float = 24.19997
-    # Swing feet: world pose of the foot body.
-    foot_kp: float = 100.0
+    # Swing feet: world pose of the foot body. The position gain decides whether a capture-point
+    # step lands where it is aimed: at 100 the swing foot of a walker drifting sideways landed
+    # 30-50 cm short of its target, step after step, until it fell. On the 22 recorded walks of
+    # tracking_table.txt from nine start frames each (bench_balance_settings.py), 150 left 183
+    # of 198 runs without a fall (18 falls) against 165 (39), the pushes from starts 0, 7 and 15
+    # survived 119 of 132 against 93, and the 26 generated walks of bench_balance.py --generated
+    # fell 187 times against 219; 125 and 200 measured alike (60 of 66 runs from starts 0, 7,
+    # 15), 175 and 300 worse (57, 52), critical damping (foot_kd 24.5) no better (58).
+    foot_kp: float = 150.0
     foot_rot_kp: float = 100.0
     foot_kd: float = 28.480072
     w_foot: float = 7.022919

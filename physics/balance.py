@@ -123,9 +123,11 @@ class BalanceConfig:
     step_gain: float = 1.2
     # step_drift > 0 lands the foot further still, to steer the walker back onto the path; with
     # follow_stance the path follows the walker, and 0 measured better than the 0.221594 tuned
-    # before it: on the 22 recorded walks from nine start frames each, 165 of 198 runs without a
-    # fall against 151, 39 falls against 48, the starts' MPJPE medians 5.4-7.2 cm against
-    # 7.3-9.9; pushes 93 of 132 survived either way; generated walks 219 falls against 220.
+    # before it (measured with foot_kp 100): on the 22 recorded walks from nine start frames
+    # each, 165 of 198 runs without a fall against 151, 39 falls against 48, the starts' MPJPE
+    # medians 5.4-7.2 cm against 7.3-9.9; pushes 93 of 132 survived either way; generated walks
+    # 219 falls against 220. With foot_kp 150: 183 of 198 against 135, 18 falls against 74,
+    # pushes 119 of 132 against 84 (balance_settings.txt).
     step_drift: float = 0.0
     step_limit: float = 0.8
     time_to_land_s: float = 0.25
@@ -164,10 +166,11 @@ class BalanceConfig:
     # its reference then differentiates across the present frame and sees landings coming, and
     # the stream runs that many frames ahead of the figure. Only for a stream that can run
     # ahead (a generator: walknet track --generate takes 2); one that hands over the frame it
-    # made this frame (the viewer's) would repeat it. Fed live, the 22 recorded walks of
-    # tracking_table.txt fell 11, 10, 8, 10 and 12 times at 0, 1, 2, 4 and 8 frames (14, 16,
-    # 17, 17 and 16 of 22 without a fall), the 26 generated walks of bench_balance.py
-    # --generated 342, 264, 269, 239 and 257 times.
+    # made this frame (the viewer's) would repeat it. Fed live (with foot_kp 100), the 22
+    # recorded walks of tracking_table.txt fell 11, 10, 8, 10 and 12 times at 0, 1, 2, 4 and 8
+    # frames (14, 16, 17, 17 and 16 of 22 without a fall), the 26 generated walks of
+    # bench_balance.py --generated 342, 264, 269, 239 and 257 times; with foot_kp 150, at 0
+    # and 2 frames: recorded 8 and 1 falls (16 and 21 of 22), generated 300 and 244.
     stream_lookahead: int = 0
     solver: str = "daqp"
     solve_timeout_s: float = 0.05

@@ -546,6 +546,7 @@ def test_a_stream_tells_a_continuation_from_a_jump(humanoid_xml):
     stream.push(5 / fps, qpos[0], qpos[1])
     assert len(stream._frames) == 2
 
+
 def test_a_stream_reuses_each_frames_kinematics_and_answers_as_a_fresh_window(humanoid_xml):
     model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
     stream = StreamReference(model, fps, feet)

@@ -180,6 +180,7 @@ def run_track(args) -> int:
     from dataclasses import asdict
 
     from apps.cli import UserError
+    from physics.balance import MAX_STREAM_LOOKAHEAD, BalanceConfig
     from physics.repair import RepairConfig
     from physics.tracking import Tracker, TrackerConfig
 
@@ -197,8 +198,9 @@ def run_track(args) -> int:
         if getattr(args, flag) and not args.balance:
             raise UserError(f"--{flag.replace('_', '-')} is a balance-mode repair: give "
                             "--balance")
-    if not 0 <= args.lookahead <= 30:
-        raise UserError(f"--lookahead must be 0 to 30 frames, got {args.lookahead}")
+    if not 0 <= args.lookahead <= MAX_STREAM_LOOKAHEAD:
+        raise UserError(f"--lookahead must be 0 to {MAX_STREAM_LOOKAHEAD} frames, got "
+                        f"{args.lookahead}")
     config = TrackerConfig(mode="balance" if args.balance else "assist" if args.assist else "pd",
                            feedforward=not args.no_feedforward, gain_scale=args.gain_scale,
                            swing_clearance=TrackerConfig.swing_clearance
@@ -208,7 +210,6 @@ def run_track(args) -> int:
                            anchor_stance=False if args.no_anchor else None)
     if args.balance and args.generate:
         # A generator can run ahead of the figure (a viewer's per-frame target cannot).
-        from physics.balance import BalanceConfig
         config.balance = BalanceConfig(stream_lookahead=args.lookahead)
     source, reference, skeleton, shape = _reference(args)
     model = _model(args, skeleton, shape)

@@ -112,7 +112,8 @@ def take_and_model(path: Path | None, seconds: float):
 
 
 class _Replay:
-    """A Motion handed to the tracker frame by frame, as a live stream (no lookahead)."""
+    """A Motion handed to the tracker frame by frame, as a live stream (which the tracker may
+    take ahead of the figure, BalanceConfig.stream_lookahead)."""
 
     def __init__(self, motion):
         # Not ``.motion``: the tracker takes a reference with one for a whole Motion.
@@ -125,13 +126,22 @@ class _Replay:
         return pose
 
 
+def tracker_for(model, motion, mode: str, config: TrackerConfig):
+    """(Tracker of ``motion`` under ``config``, the max_frames to run it for); mode "live": fed
+    frame by frame as a stream, which runs as many frames as the take has."""
+    live = mode == "live"
+    return (Tracker(model, _Replay(motion) if live else motion, config),
+            motion.num_frames - 1 if live else None)
+
+
 def run_mode(model, motion, mode: str, repeats: int, rate: dict | None = None,
              stream: bool = False):
     best = None
     for _ in range(repeats):
-        tracker = Tracker(model, _Replay(motion) if stream else motion, mode_config(mode, rate))
+        tracker, frames = tracker_for(model, motion, "live" if stream else mode,
+                                      mode_config(mode, rate))
         cpu = time.thread_time()
-        result = tracker.run(max_frames=motion.num_frames - 1 if stream else None)
+        result = tracker.run(max_frames=frames)
         tracker.cpu_s = time.thread_time() - cpu   # this thread's CPU time: robust to load
         if best is None or result.realtime_factor > best[0].realtime_factor:
             best = (result, tracker)
@@ -211,9 +221,8 @@ def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: floa
     """Track ``motion`` with ``force`` (N, MuJoCo frame) on the root for ``length_s`` from
     ``start_s``; the tracker afterwards. ``config``: the TrackerConfig (default
     ``mode_config(mode, rate, offline=True)``). Mode "live": balance, fed as a stream."""
-    live = mode == "live"
-    tracker = Tracker(model, _Replay(motion) if live else motion,
-                      config or mode_config("balance" if live else mode, rate, offline=True))
+    tracker, _ = tracker_for(model, motion, mode, config or mode_config(
+        "balance" if mode == "live" else mode, rate, offline=True))
     a, b = int(round(start_s * 30)), int(round((start_s + length_s) * 30))
     for i in range(motion.num_frames - 1):
         tracker.data.xfrc_applied[tracker.root_body, :3] = force if a <= i < b else 0.0
@@ -238,13 +247,9 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
         model = find_model(motion.skeleton) or build_humanoid(motion.skeleton, None, motion)
         model = str(model) if isinstance(model, Path) else model
         for mode in modes:
-            if mode == "live":
-                tracker = Tracker(model, _Replay(motion), mode_config("balance", rate, offline=True))
-                result = tracker.run(max_frames=motion.num_frames - 1)
-            else:
-                tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
-                result = tracker.run()
-            r = table_row(result, tracker)
+            tracker, frames = tracker_for(model, motion, mode, mode_config(
+                "balance" if mode == "live" else mode, rate, offline=True))
+            r = table_row(tracker.run(max_frames=frames), tracker)
             rows[mode].append(r)
             print(f"{path.name[:44]:44s} {mode:8s} {r['survival_s']:5.1f}/{r['duration_s']:<3.0f}"
                   f" {r['falls']:5d} {r['drift']:5d} {r['mpjpe_cm']:6.1f}c "

@@ -57,6 +57,8 @@ from physics.repair import RepairConfig, foot_bodies, leg_dofs, planted_feet, sw
 
 log = logging.getLogger(__name__)
 
+MAX_STREAM_LOOKAHEAD = 30   # frames (1 s at 30 fps): BalanceConfig.stream_lookahead's bound
+
 
 @dataclass
 class BalanceConfig:
@@ -182,8 +184,10 @@ class BalanceConfig:
             raise ValueError(f"control_hz must be positive, got {self.control_hz}")
         if self.sides < 3:
             raise ValueError(f"a friction pyramid needs at least 3 sides, got {self.sides}")
-        if not (isinstance(self.stream_lookahead, int) and 0 <= self.stream_lookahead <= 30):
-            raise ValueError(f"stream_lookahead must be an integer number of frames in [0, 30], "
+        if not (isinstance(self.stream_lookahead, int)
+                and 0 <= self.stream_lookahead <= MAX_STREAM_LOOKAHEAD):
+            raise ValueError(f"stream_lookahead must be an integer number of frames in "
+                             f"[0, {MAX_STREAM_LOOKAHEAD}], "
                              f"got {self.stream_lookahead!r}")
         if not 0 < self.friction:
             raise ValueError(f"friction must be positive, got {self.friction}")

@@ -225,15 +225,15 @@ class MotionReference:
         for t in range(T - 1):
             mujoco.mj_differentiatePos(model, self._dq[t], 1.0, qpos[t], qpos[t + 1])
         cache = self._pose_cache
-        poses = []
-        for q in qpos:
-            key = q.tobytes() if cache is not None else None
-            pose = cache.get(key) if cache is not None else None
-            if pose is None:
-                pose = self._pose(q)
-                if cache is not None:
-                    cache[key] = pose
-            poses.append(pose)
+        if cache is None:
+            poses = [self._pose(q) for q in qpos]
+        else:
+            poses = []
+            for q in qpos:
+                key = q.tobytes()
+                if key not in cache:
+                    cache[key] = self._pose(q)
+                poses.append(cache[key])
         # One stack of the poses' flat vectors, cut into (T, ...) views: eleven stacks of small
         # arrays were a sixth of a live stream's reference cost.
         table = np.stack(poses)

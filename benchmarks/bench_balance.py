@@ -23,7 +23,11 @@ reference's path was moved so that its standing foot neither slides nor hovers,
 physics/anchor.py; balance mode only), how far the balance mode moved its reference to
 follow the walker's standing feet (``follow``: the largest floor-plane offset, cm;
 BalanceConfig.follow_stance) and the MPJPE before that move (``global``: against the
-reference where the input put it, the walker's path error included), plus a push test
+reference where the input put it, the walker's path error included), what the repaired
+reference asks of its feet (``edge``: the share of its planted frames in which the touching
+sole corners span no polygon, a sole on an edge or a corner; ``CoP out``: how far, cm, the
+centre of pressure its centre of mass needs lies outside the touching soles in the others;
+balance mode on a whole take only, ``MotionReference.support_check``), plus a push test
 (``--push N``: N newtons for 0.2 s on the pelvis from the side and from behind, 1 s into the
 take).
 
@@ -201,7 +205,21 @@ def table_row(result, tracker) -> dict:
                                        tracker.humanoid.total_mass),
         "rtf": result.realtime_factor, "duration_s": result.duration_s,
         "path_cm_s": metrics.path_repair(result.anchor, 30.0)["speed_cm_s"],
+        **reference_support(tracker),
     }
+
+
+def reference_support(tracker) -> dict:
+    """The balance mode's repaired whole-take reference against what its feet can carry
+    (``MotionReference.support_check``): ``edge``, the share of its planted frames standing on
+    a sole's edge or corner, and ``cop_out``, how far (cm, mean) the centre of pressure its
+    centre of mass needs lies outside the touching soles in the others. NaN in the other modes
+    and for a live stream."""
+    ref = getattr(tracker.controller, "_reference", None)
+    if ref is None:
+        return {"edge": float("nan"), "cop_out_cm": float("nan")}
+    check = ref.support_check()
+    return {"edge": check.unsupported, "cop_out_cm": check.cop_out_cm}
 
 
 def push_directions(motion) -> dict[str, np.ndarray]:
@@ -238,7 +256,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
     header = (f"{'take':44s} {'mode':8s} {'survival':>9s} {'falls':>5s} {'drift':>5s} "
               f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
-              f"{'assist':>6s} {'RT x':>5s} {'path':>5s} {'follow':>6s} {'global':>7s}")
+              f"{'assist':>6s} {'RT x':>5s} {'path':>5s} {'follow':>6s} {'global':>7s} "
+              f"{'edge':>5s} {'CoP out':>7s}")
     print(header)
     rows = {mode: [] for mode in modes}
     pushes = {mode: [] for mode in modes}
@@ -256,8 +275,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
                   f"{r['slide_kin']:9.1f} "
                   f"{r['slide_phys']:10.1f} {r['slide_phys'] / r['slide_kin']:6.2f} "
                   f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}"
-                  f" {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c {r['mpjpe_global_cm']:6.1f}c",
-                  flush=True)
+                  f" {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c {r['mpjpe_global_cm']:6.1f}c"
+                  f" {100 * r['edge']:4.0f}% {r['cop_out_cm']:6.1f}c", flush=True)
         if push > 0:
             directions = push_directions(motion)
             for mode in modes:
@@ -295,6 +314,11 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
             f"{max(r['pen_max_cm'] for r in rows):.2f} cm; assist median "
             f"{np.median([r['assist'] for r in rows]):.2f} m g; real time x median "
             f"{np.median([r['rtf'] for r in rows]):.1f}")
+    edge = [r["edge"] for r in rows]
+    if np.isfinite(edge).any():
+        line += (f"; reference on a sole edge in a median {100 * np.nanmedian(edge):.0f}% of its "
+                 f"planted frames (max {100 * np.nanmax(edge):.0f}%), centre of pressure outside "
+                 f"the soles by a median {np.nanmedian([r['cop_out_cm'] for r in rows]):.2f} cm")
     if pushes:
         line += f"; pushes survived {sum(pushes)}/{len(pushes)}"
     return line
@@ -359,7 +383,8 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
     print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'drift':>5s} {'MPJPE':>7s} "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
-          f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s} {'follow':>6s} {'global':>7s}")
+          f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s} {'follow':>6s} {'global':>7s} "
+          f"{'edge':>5s} {'CoP out':>7s}")
     totals = []
     for name, descs in generated_cases(seconds):
         gen.reset()
@@ -380,7 +405,8 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
               f"{r['slide_phys'] / max(r['slide_kin'], 1e-9):6.2f} {r['pen_cm']:5.2f} "
               f"{r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f} "
               f"{gen.reseeds - reseeds:7d} {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c "
-              f"{r['mpjpe_global_cm']:6.1f}c", flush=True)
+              f"{r['mpjpe_global_cm']:6.1f}c {100 * r['edge']:4.0f}% {r['cop_out_cm']:6.1f}c",
+              flush=True)
     whole = sum(r["falls"] == 0 for r in totals)
     print(f"{whole} of {len(totals)} walks tracked to the end without a fall "
           f"({sum(r['drift'] for r in totals)} of {sum(r['falls'] for r in totals)} falls path "
@@ -388,7 +414,10 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"in {sum(r['mpjpe_cm'] < 5 for r in totals)}, median "
           f"{np.median([r['mpjpe_cm'] for r in totals]):.1f} cm (global "
           f"{np.median([r['mpjpe_global_cm'] for r in totals]):.1f} cm); median sliding ratio "
-          f"{np.nanmedian([r['slide_phys'] / max(r['slide_kin'], 1e-9) for r in totals]):.2f}")
+          f"{np.nanmedian([r['slide_phys'] / max(r['slide_kin'], 1e-9) for r in totals]):.2f}"
+          f"; reference on a sole edge in a median {100 * np.nanmedian([r['edge'] for r in totals]):.0f}% "
+          f"of its planted frames, centre of pressure outside the soles by a median "
+          f"{np.nanmedian([r['cop_out_cm'] for r in totals]):.2f} cm")
 
 
 def main(argv=None) -> int:

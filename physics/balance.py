@@ -69,6 +69,8 @@ class BalanceConfig:
 
     # QP rate. 50 Hz with servo (200, 30) is 1.5x faster and as good on recorded walks, but on
     # the generated walks it falls far sooner (bench_balance.py --generated --hz 50/200/30).
+    # Faster buys nothing: the 26 generated walks fell 187 times at 100 Hz, 190 at 150 and 187
+    # at 300 (a solve every physics step).
     control_hz: float = 100.0
     # Joint tracking (actuated dofs).
     joint_kp: float = 164.382021

@@ -87,6 +87,50 @@ def outside(cop: np.ndarray, support) -> float:
     return max(0.0, float(np.max(A @ cop - b)))
 
 
+@dataclass(frozen=True)
+class SupportCheck:
+    """What a reference's feet can carry, over its frames that plant a foot.
+
+    frames: how many frames plant a foot; unsupported: the fraction of them whose touching sole
+    corners span no polygon (a sole standing on an edge or a corner: no centre of pressure a
+    loaded foot could hold); cop_out_cm, cop_out_p95_cm: the mean and 95th percentile, over the
+    others, of how far (cm) the centre of pressure the centre of mass needs lies outside that
+    polygon (0 inside). NaN where no frame qualifies.
+    """
+
+    frames: int
+    unsupported: float
+    cop_out_cm: float
+    cop_out_p95_cm: float
+
+
+def support_check(cop: np.ndarray, corners: np.ndarray, planted: np.ndarray,
+                  touch_height: float) -> SupportCheck:
+    """:class:`SupportCheck` of centres of pressure ``cop`` (T, 2), sole corners ``corners``
+    (T, C, 3) (z up, the floor at 0; a corner below ``touch_height`` touches) and ``planted``
+    (T,) bool, the frames where the reference stands on a foot."""
+    cop = np.asarray(cop, dtype=float)
+    corners = np.asarray(corners, dtype=float)
+    planted = np.asarray(planted, dtype=bool)
+    if cop.ndim != 2 or cop.shape[1] != 2 or corners.ndim != 3 or corners.shape[2] != 3 \
+            or not (len(cop) == len(corners) == len(planted)) or planted.ndim != 1:
+        raise ValueError(f"support_check needs cop (T, 2), corners (T, C, 3) and planted (T,), "
+                         f"got {cop.shape}, {corners.shape} and {planted.shape}")
+    out, none = [], 0
+    for t in np.flatnonzero(planted):
+        pts = corners[t][corners[t, :, 2] < touch_height, :2]
+        support = support_halfspaces(pts, margin=0.0)
+        if support is None:
+            none += 1
+        else:
+            out.append(outside(cop[t], support))
+    n = int(planted.sum())
+    d = 100.0 * np.array(out)
+    return SupportCheck(n, none / n if n else float("nan"),
+                        float(d.mean()) if len(d) else float("nan"),
+                        float(np.percentile(d, 95)) if len(d) else float("nan"))
+
+
 def gradient_matrix(T: int, fps: float) -> sp.csr_matrix:
     """(T, T) matrix of ``np.gradient`` at rate ``fps``: central differences inside, one-sided
     at the ends (the reference's velocities and accelerations are taken this way)."""

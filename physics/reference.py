@@ -19,7 +19,8 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from physics.centroidal import cop_shift, lipm_cop, support_halfspaces
+from physics.centroidal import (SupportCheck, cop_shift, lipm_cop, support_check,
+                                support_halfspaces)
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_lock_offsets,
                             flatten_rotations, leg_dofs, lock_feet, plant_offsets, sole_boxes,
                             sole_face_corners, subtree_geoms, toe_bodies)
@@ -209,6 +210,15 @@ class MotionReference:
             pts = corners[corners[:, 2] < touch_height, :2]
             out.append(support_halfspaces(pts, self.repair.com_shift_config.margin))
         return out
+
+    def support_check(self) -> "SupportCheck":
+        """How far this (repaired) reference is from what its feet can carry: over the frames
+        that plant a foot, how often the touching soles span no polygon and how far outside it
+        the linear inverted pendulum's centre of pressure lies (:func:`physics.centroidal.
+        support_check`; the touch height of the centre-of-mass re-planning)."""
+        return support_check(lipm_cop(self.com, self.com_acc), self.sole_corners,
+                             self._planted.any(axis=1),
+                             self.repair.com_shift_config.touch_height)
 
     def _kinematics(self, derive: bool = True) -> None:
         """Derivatives, centre of mass and feet of every frame of ``self.qpos`` (``derive``

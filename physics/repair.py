@@ -74,7 +74,9 @@ class RepairConfig:
     # correction at most lock_limit metres (a leg reaches only so far), lock_iterations
     # damped least-squares steps per frame. Off by default: on recorded Bandai walks and the
     # default checkpoint's walk it did not improve survival (it shortened it on two of three)
-    # nor the physics output's sliding, which the balance QP already holds down.
+    # nor the physics output's sliding, which the balance QP already holds down; on the 26
+    # generated walks of bench_balance.py --generated, after stance anchoring, 186 falls against
+    # 187 (187 with lock_limit 0.3).
     foot_lock: bool = False
     lock_limit: float = 0.15
     lock_iterations: int = 4
@@ -94,6 +96,13 @@ class RepairConfig:
     # Why: posed on this body, the right foot of recorded Bandai walks stands on its toe box in
     # mid-stance, its sole tilted about 3 degrees and its heel 0.2-0.7 cm up (median over such
     # frames), so its only support is 18-21 cm ahead of the ankle.
+    # Other flattenings measured on the 26 generated walks of bench_balance.py --generated (187
+    # falls as shipped), whose planted soles stand on an edge in up to half their frames
+    # (bench_reference.py): every planted frame turned flat on its own, 376 falls (the heel-to-
+    # toe roll is gone); a stance with no flat frame turned by the mean of its flattest ones,
+    # 247; such a stance's sideways roll alone levelled, 174, but on the 198 recorded runs of
+    # balance_settings.txt 176 without a fall against 183; frames standing on the heel's edge
+    # turned flat one by one, 195.
     flat_max_deg: float = 6.0
     # Centre of mass re-planned so the centre of pressure it needs lies inside the feet that
     # touch (physics/centroidal.py): the pelvis shifted in the floor plane, the feet kept where

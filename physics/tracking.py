@@ -238,7 +238,15 @@ class MotionReference:
 
 class GeneratorReference:
     """A live generator (``.step(descriptor, clamp) -> Pose``) as a pose stream; assign
-    :attr:`descriptor` at any time to steer it."""
+    :attr:`descriptor` at any time to steer it.
+
+    The generator runs open loop: its history window holds its own frames, not the simulated
+    ones. Closing the loop (the simulated frame, encoded as the checkpoint's features, written
+    over the generator's in its window each frame) measured worse in balance mode: over the
+    nine affect zones, 10 s each with no lookahead, 19 falls open loop, 36 with the joint
+    rotations fed back half-way (their foot sliding rising from 27-111 to 58-120 cm/s) and 71
+    fed back whole: conditioned on a body that lags its reference, the model makes a worse
+    walk rather than one the body can follow."""
 
     def __init__(self, generator, descriptor, clamp: bool = False):
         self.generator = generator

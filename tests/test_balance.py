@@ -420,6 +420,19 @@ def test_planted_reference_feet_stand_flat_on_the_floor(humanoid_xml):
     np.testing.assert_allclose(fixed.qpos[:, 3:7], bent[:, 3:7])
 
 
+def test_a_reference_tipped_onto_its_heels_is_reported_standing_on_sole_edges(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
+    assert MotionReference(model, qpos, fps, feet).support_check().unsupported < 0.05
+    # Both ankles flexed 20 degrees: planted feet stand on their heels' edges, which the
+    # one-rotation-per-stance flattening leaves as they are (no flat frame to take it from).
+    ankles = [model.jnt_qposadr[model.body_jntadr[b]] for b in feet]
+    tipped = qpos.copy()
+    tipped[:, ankles] += np.radians(20.0)
+    check = MotionReference(model, tipped, fps, feet).support_check()
+    assert check.frames > 0.9 * len(qpos)
+    assert check.unsupported > 0.5
+
+
 def test_feet_that_are_not_boxes_are_planted_but_not_turned(humanoid_xml):
     import copy
 

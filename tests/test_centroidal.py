@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from physics.centroidal import (GRAVITY, CopShiftConfig, cop_shift, gradient_matrix, lipm_cop,
-                                outside, support_halfspaces)
+                                outside, support_check, support_halfspaces)
 
 SQUARE = np.array([[0.0, 0.0], [0.2, 0.0], [0.2, 0.1], [0.0, 0.1]])
 
@@ -35,6 +35,35 @@ def test_support_is_the_hull_of_the_touching_corners_shrunk_by_the_margin():
     assert support_halfspaces(SQUARE[:2], 0.0) is None
     assert support_halfspaces(np.array([[0, 0], [0.1, 0], [0.2, 0]]), 0.0) is None
     assert np.isnan(outside(np.zeros(2), None))
+
+
+def _box_corners(lift_two: bool = False, up: float = 0.0) -> np.ndarray:
+    """(4, 3) corners of a 20 x 10 cm sole ``up`` m above the floor; ``lift_two``: its front edge
+    5 cm higher (the sole stands on its back edge)."""
+    c = np.column_stack([SQUARE, np.full(4, up)])
+    if lift_two:
+        c[1:3, 2] += 0.05
+    return c
+
+
+def test_support_check_counts_edges_and_measures_the_centre_of_pressure_outside_the_soles():
+    corners = np.stack([_box_corners(), _box_corners(), _box_corners(lift_two=True),
+                        _box_corners(up=0.3)])
+    cop = np.array([[0.1, 0.05], [0.25, 0.05], [0.1, 0.05], [5.0, 5.0]])
+    planted = np.array([True, True, True, False])     # the last frame is a flight
+    check = support_check(cop, corners, planted, touch_height=0.015)
+    assert check.frames == 3
+    assert check.unsupported == pytest.approx(1 / 3)  # the sole on its edge
+    assert check.cop_out_cm == pytest.approx(2.5)     # 0 inside, 5 cm beyond the front edge
+    assert check.cop_out_p95_cm == pytest.approx(4.75)
+
+
+def test_support_check_of_no_planted_frame_is_undecided_and_bad_shapes_are_refused():
+    check = support_check(np.zeros((2, 2)), np.stack([_box_corners()] * 2), np.zeros(2, bool),
+                          0.015)
+    assert check.frames == 0 and np.isnan(check.unsupported) and np.isnan(check.cop_out_cm)
+    with pytest.raises(ValueError, match="support_check needs"):
+        support_check(np.zeros((3, 2)), np.stack([_box_corners()] * 2), np.ones(2, bool), 0.015)
 
 
 def test_gradient_matrix_is_numpys_gradient():

@@ -63,7 +63,10 @@ class GeneratorConfig:
                    check changes by more than one feature or 0.03: no check flips, so the
                    cheapest sampling setting stays.
     sample_hidden: sample the hidden units in those iterations (False: all mean-field, a
-                   deterministic walk whatever the seed).
+                   deterministic walk whatever the seed). Mean-field walks are no easier to
+                   balance: the 26 generated walks of bench_balance.py --generated fell 218
+                   times (9 without a fall) against 187 (5); the nine affect zones, 30 s each,
+                   6 times against 12-15 for three seeds of sampled walks.
     runaway_rms:   a frame whose RMS over its normalised features exceeds this is a runaway
                    (recorded Bandai frames reach 3.6 in the shipped model's features, 5.9 with
                    the near-constant columns the earlier one kept).

@@ -246,6 +246,20 @@ def run_track(args) -> int:
     return 0
 
 
+def _support(tracker) -> dict | None:
+    check = getattr(tracker.controller, "support_check", lambda: None)()
+    if check is None:
+        return None
+    return {"planted_frames": check.frames, "on_sole_edge_fraction": _finite(check.unsupported),
+            "cop_outside_cm": _finite(check.cop_out_cm),
+            "cop_outside_p95_cm": _finite(check.cop_out_p95_cm)}
+
+
+def _finite(v: float) -> float | None:
+    """JSON has no NaN: an undecided value (no planted frame) is null."""
+    return float(v) if v == v else None
+
+
 def _num(v) -> str:
     return "n/a" if v is None else f"{v:.1f}"
 
@@ -316,7 +330,12 @@ def track_report(result, tracker, source: str = "", model: str = "",
     with the reference as tracked (lifted by ``height_offset_cm``; where ``anchored``, moved by
     the stance anchoring, ``path_repair`` saying how far, see physics.metrics.path_repair; in
     balance mode moved with the walker's standing feet, ``path_follow``);
-    ``mpjpe_unfollowed_cm`` compares with the reference before that last move.
+    ``mpjpe_unfollowed_cm`` compares with the reference before that last move, and
+    ``mpjpe_root_relative_cm`` each frame's joints about its own root in both (the pose's error
+    without the path's). ``reference_support`` (balance mode on a whole take, else null) says
+    what the repaired reference asks of its feet: the share of its planted frames on a sole's
+    edge or corner and how far its centre of pressure lies outside the soles
+    (physics.reference.MotionReference.support_check).
     """
     import numpy as np
 
@@ -337,6 +356,8 @@ def track_report(result, tracker, source: str = "", model: str = "",
         # Against the reference where it was before the controller moved it to the walker:
         # global error, the walker's path error included.
         "mpjpe_unfollowed_cm": metrics.mpjpe_cm(sim_pos, placed_pos - result.follow[:, None]),
+        "mpjpe_root_relative_cm": metrics.root_relative_mpjpe_cm(sim_pos, placed_pos,
+                                                                 sk.root_index()),
         "falls": result.falls,
         "fall_times_s": [float(t) for t in result.fall_times],
         "fall_reasons": list(result.fall_reasons),
@@ -367,6 +388,7 @@ def track_report(result, tracker, source: str = "", model: str = "",
         "anchored": tracker.anchored,
         "path_repair": metrics.path_repair(result.anchor, fps),
         "path_follow": metrics.path_repair(result.follow, fps),
+        "reference_support": _support(tracker),
         "body_mass_kg": mass,
         "kinematic": kin,
         "physics": phys,

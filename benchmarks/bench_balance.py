@@ -23,7 +23,8 @@ reference's path was moved so that its standing foot neither slides nor hovers,
 physics/anchor.py; balance mode only), how far the balance mode moved its reference to
 follow the walker's standing feet (``follow``: the largest floor-plane offset, cm;
 BalanceConfig.follow_stance) and the MPJPE before that move (``global``: against the
-reference where the input put it, the walker's path error included), what the repaired
+reference where the input put it, the walker's path error included) and the root-relative one (``local``: each frame's joints
+about its own root in both, the pose error without the path's), what the repaired
 reference asks of its feet (``edge``: the share of its planted frames in which the touching
 sole corners span no polygon, a sole on an edge or a corner; ``CoP out``: how far, cm, the
 centre of pressure its centre of mass needs lies outside the touching soles in the others;
@@ -196,6 +197,8 @@ def table_row(result, tracker) -> dict:
         "falls": result.falls,
         "drift": result.fall_reasons.count("path drift"),
         "mpjpe_cm": metrics.mpjpe_cm(sim_pos, result.placed.world_positions()),
+        "mpjpe_local_cm": metrics.root_relative_mpjpe_cm(
+            sim_pos, result.placed.world_positions(), sk.root_index()),
         "mpjpe_global_cm": metrics.mpjpe_cm(
             sim_pos, result.placed.world_positions() - result.follow[:, None]),
         "follow_max_cm": metrics.path_repair(result.follow, 30.0)["max_cm"],
@@ -215,10 +218,9 @@ def reference_support(tracker) -> dict:
     a sole's edge or corner, and ``cop_out``, how far (cm, mean) the centre of pressure its
     centre of mass needs lies outside the touching soles in the others. NaN in the other modes
     and for a live stream."""
-    ref = getattr(tracker.controller, "_reference", None)
-    if ref is None:
+    check = getattr(tracker.controller, "support_check", lambda: None)()
+    if check is None:
         return {"edge": float("nan"), "cop_out_cm": float("nan")}
-    check = ref.support_check()
     return {"edge": check.unsupported, "cop_out_cm": check.cop_out_cm}
 
 
@@ -257,7 +259,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
               f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
               f"{'assist':>6s} {'RT x':>5s} {'path':>5s} {'follow':>6s} {'global':>7s} "
-              f"{'edge':>5s} {'CoP out':>7s}")
+              f"{'local':>6s} {'edge':>5s} {'CoP out':>7s}")
     print(header)
     rows = {mode: [] for mode in modes}
     pushes = {mode: [] for mode in modes}
@@ -276,7 +278,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
                   f"{r['slide_phys']:10.1f} {r['slide_phys'] / r['slide_kin']:6.2f} "
                   f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}"
                   f" {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c {r['mpjpe_global_cm']:6.1f}c"
-                  f" {100 * r['edge']:4.0f}% {r['cop_out_cm']:6.1f}c", flush=True)
+                  f" {r['mpjpe_local_cm']:5.1f}c {100 * r['edge']:4.0f}% {r['cop_out_cm']:6.1f}c",
+                  flush=True)
         if push > 0:
             directions = push_directions(motion)
             for mode in modes:
@@ -299,6 +302,7 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
     if not rows:
         return f"{mode}: no takes"
     mp = np.array([r["mpjpe_cm"] for r in rows])
+    local = np.array([r["mpjpe_local_cm"] for r in rows])
     kin = np.array([r["slide_kin"] for r in rows])
     phys = np.array([r["slide_phys"] for r in rows])
     both = np.isfinite(kin) & np.isfinite(phys)
@@ -307,7 +311,9 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
             f"path drift: upright, off the reference's path); MPJPE median "
             f"{np.median(mp):.1f} cm, "
             f"max {mp.max():.1f}, under 5 cm on {int((mp < 5).sum())} (global, before following "
-            f"the walker: median {np.median([r['mpjpe_global_cm'] for r in rows]):.1f} cm); "
+            f"the walker: median {np.median([r['mpjpe_global_cm'] for r in rows]):.1f} cm; "
+            f"root-relative: median {np.median(local):.1f} cm, max {local.max():.1f}, under 5 cm "
+            f"on {int((local < 5).sum())}); "
             f"sliding median kinematic "
             f"{np.median(kin[both]):.1f} -> physics {np.median(phys[both]):.1f} cm/s (physics "
             f"lower on {int((phys[both] < kin[both]).sum())} of {int(both.sum())}); penetration max "
@@ -384,7 +390,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
           f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s} {'follow':>6s} {'global':>7s} "
-          f"{'edge':>5s} {'CoP out':>7s}")
+          f"{'local':>6s} {'edge':>5s} {'CoP out':>7s}")
     totals = []
     for name, descs in generated_cases(seconds):
         gen.reset()
@@ -405,15 +411,16 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
               f"{r['slide_phys'] / max(r['slide_kin'], 1e-9):6.2f} {r['pen_cm']:5.2f} "
               f"{r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f} "
               f"{gen.reseeds - reseeds:7d} {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c "
-              f"{r['mpjpe_global_cm']:6.1f}c {100 * r['edge']:4.0f}% {r['cop_out_cm']:6.1f}c",
-              flush=True)
+              f"{r['mpjpe_global_cm']:6.1f}c {r['mpjpe_local_cm']:5.1f}c {100 * r['edge']:4.0f}% "
+              f"{r['cop_out_cm']:6.1f}c", flush=True)
     whole = sum(r["falls"] == 0 for r in totals)
     print(f"{whole} of {len(totals)} walks tracked to the end without a fall "
           f"({sum(r['drift'] for r in totals)} of {sum(r['falls'] for r in totals)} falls path "
           f"drift); MPJPE under 5 cm "
           f"in {sum(r['mpjpe_cm'] < 5 for r in totals)}, median "
           f"{np.median([r['mpjpe_cm'] for r in totals]):.1f} cm (global "
-          f"{np.median([r['mpjpe_global_cm'] for r in totals]):.1f} cm); median sliding ratio "
+          f"{np.median([r['mpjpe_global_cm'] for r in totals]):.1f} cm, root-relative "
+          f"{np.median([r['mpjpe_local_cm'] for r in totals]):.1f} cm); median sliding ratio "
           f"{np.nanmedian([r['slide_phys'] / max(r['slide_kin'], 1e-9) for r in totals]):.2f}"
           f"; reference on a sole edge in a median {100 * np.nanmedian([r['edge'] for r in totals]):.0f}% "
           f"of its planted frames, centre of pressure outside the soles by a median "

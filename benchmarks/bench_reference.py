@@ -43,7 +43,7 @@ def measure(model, motion: Motion) -> dict:
     """The input's sliding, the anchoring's path repair and the repaired reference's support
     check, for one whole motion."""
     tracker = Tracker(model, motion, mode_config("balance", offline=True))
-    check = tracker.controller._reference.support_check()
+    check = tracker.controller.support_check()
     kin = metrics.motion_metrics(motion.world_positions(), motion.skeleton, motion.fps)
     return {"slide": kin.foot_slide_cm_s,
             "path": metrics.path_repair(vec_from_mj(tracker.anchor_offsets),

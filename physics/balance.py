@@ -762,6 +762,12 @@ class BalanceTracking:
             return self._stream.repair
         return self.repair if self._reference is not None else None
 
+    def support_check(self):
+        """What the repaired whole-take reference asks of its feet
+        (:meth:`physics.reference.MotionReference.support_check`); None for a live stream, whose
+        reference is rebuilt frame by frame, and before the first frame."""
+        return self._reference.support_check() if self._reference is not None else None
+
     def _motion_reference(self):
         """The whole reference Motion, placed and anchored as the tracker does it (None for a
         stream)."""

@@ -354,6 +354,23 @@ def mpjpe_cm(positions, reference) -> float:
     return float(np.linalg.norm(a - b, axis=-1).mean() * 100.0)
 
 
+def root_relative_mpjpe_cm(positions, reference, root: int) -> float:
+    """:func:`mpjpe_cm` of the poses alone: every frame's points taken relative to its own
+    ``root`` point (an index into P) in both, so the path's error (a walker behind or beside
+    its reference) drops out and only the body's shape about its root counts (the root-relative
+    MPJPE of the physics-based tracking literature, against the global one above).
+
+    positions, reference: (T, P, 3) metres, the same points in the same order.
+    """
+    a = _check_positions(positions)
+    b = _check_positions(reference, "reference")
+    if a.shape != b.shape:
+        raise ValueError(f"positions {a.shape} and reference {b.shape} must have the same shape")
+    if not (isinstance(root, (int, np.integer)) and 0 <= root < a.shape[1]):
+        raise ValueError(f"root must index one of the {a.shape[1]} points, got {root!r}")
+    return mpjpe_cm(a - a[:, root:root + 1], b - b[:, root:root + 1])
+
+
 def _durations(fall_times, duration_s) -> tuple[np.ndarray, float]:
     duration_s = _positive(duration_s, "duration_s")
     t = np.asarray(list(fall_times), dtype=float).reshape(-1)

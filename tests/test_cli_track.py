@@ -74,6 +74,10 @@ def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(t
     assert doc["anchored"] is True and doc["path_repair"]["max_cm"] >= 0.0
     assert doc["path_follow"]["max_cm"] >= 0.0
     assert doc["physics"]["mpjpe_unfollowed_cm"] >= 0.0
+    assert doc["physics"]["mpjpe_root_relative_cm"] >= 0.0
+    support = doc["reference_support"]
+    assert support["planted_frames"] > 0 and 0.0 <= support["on_sole_edge_fraction"] <= 1.0
+    assert support["cop_outside_cm"] >= 0.0
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-anchor"], tmp_path, capsys)
     assert doc["anchored"] is False and doc["path_repair"]["max_cm"] == 0.0
 
@@ -82,6 +86,7 @@ def test_pd_and_assist_follow_the_path_as_given(take, tmp_path, capsys):
     doc = run_json([str(take), "--assist", "--seconds", "1"], tmp_path, capsys)
     assert doc["anchored"] is False
     assert doc["path_repair"] == {"speed_cm_s": 0.0, "max_cm": 0.0, "vertical_mean_cm": 0.0}
+    assert doc["reference_support"] is None     # no repaired reference outside balance mode
 
 
 def test_track_a_live_generator(tmp_path, capsys):

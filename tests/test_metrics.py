@@ -12,7 +12,8 @@ import pytest
 
 from physics.metrics import (
     assist_share, end_site_joints, estimate_floor, falls_per_minute, foot_points,
-    motion_metrics, mpjpe_cm, planar_speeds, survival_time, window_frames, world_points,
+    motion_metrics, mpjpe_cm, planar_speeds, root_relative_mpjpe_cm, survival_time, window_frames,
+    world_points,
 )
 from walknet.bvh import Skeleton, read_bvh
 from walknet.synthetic import make_walk, synthetic_skeleton
@@ -257,6 +258,18 @@ def test_mpjpe_is_the_mean_distance_in_cm_without_alignment():
     assert mpjpe_cm(moved, ref) == pytest.approx((6 * 3 + 5) / 7)
     with pytest.raises(ValueError, match="same shape"):
         mpjpe_cm(moved[:5], ref)
+
+
+def test_root_relative_mpjpe_leaves_out_the_paths_error_and_keeps_the_poses():
+    ref = tracks(10, sliding(1.0), still(-0.1))
+    behind = ref - [0.3, 0.0, 0.0]          # the whole body 30 cm behind: only the path is off
+    assert mpjpe_cm(behind, ref) == pytest.approx(30.0)
+    assert root_relative_mpjpe_cm(behind, ref, root=0) == pytest.approx(0.0, abs=1e-9)
+    bent = ref.copy()
+    bent[:, 1:, 1] += 0.05                  # every point but the root 5 cm up
+    assert root_relative_mpjpe_cm(bent, ref, root=0) == pytest.approx(5 * 6 / 7)
+    with pytest.raises(ValueError, match="root must index"):
+        root_relative_mpjpe_cm(ref, ref, root=7)
 
 
 def test_falls_per_minute_and_survival_time():

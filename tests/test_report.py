@@ -27,8 +27,11 @@ TAKES = {"dataset-1_walk_normal_001": dict(speed=1.2, seed=5),
          "dataset-1_run_active_001": dict(speed=2.6, seed=6),
          "dataset-1_walk-left_normal_001": dict(speed=1.0, seed=7)}
 # Where a measurement may be None: sliding speed without any contact (physics.metrics) and what
-# is derived from it. Settings, versions and labels may hold None as "not set" / "unknown".
-MAY_BE_NONE = {"foot_slide_cm_s", "slide_change_pct", "slide_cut"}
+# is derived from it; the repaired reference's support check outside the balance mode on a whole
+# take, and its parts where the reference plants no foot. Settings, versions and labels may hold
+# None as "not set" / "unknown".
+MAY_BE_NONE = {"foot_slide_cm_s", "slide_change_pct", "slide_cut", "reference_support",
+               "on_sole_edge_fraction", "cop_outside_cm", "cop_outside_p95_cm"}
 DESCRIPTIVE = ("/settings/", "/versions/", "/label/")
 
 

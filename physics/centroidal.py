@@ -116,6 +116,9 @@ def support_check(cop: np.ndarray, corners: np.ndarray, planted: np.ndarray,
             or not (len(cop) == len(corners) == len(planted)) or planted.ndim != 1:
         raise ValueError(f"support_check needs cop (T, 2), corners (T, C, 3) and planted (T,), "
                          f"got {cop.shape}, {corners.shape} and {planted.shape}")
+    if not (math.isfinite(touch_height) and touch_height >= 0):
+        raise ValueError(f"support_check: touch_height must be a non-negative number, got "
+                         f"{touch_height!r}")
     out, none = [], 0
     for t in np.flatnonzero(planted):
         pts = corners[t][corners[t, :, 2] < touch_height, :2]

@@ -64,6 +64,8 @@ def test_support_check_of_no_planted_frame_is_undecided_and_bad_shapes_are_refus
     assert check.frames == 0 and np.isnan(check.unsupported) and np.isnan(check.cop_out_cm)
     with pytest.raises(ValueError, match="support_check needs"):
         support_check(np.zeros((3, 2)), np.stack([_box_corners()] * 2), np.ones(2, bool), 0.015)
+    with pytest.raises(ValueError, match="touch_height"):
+        support_check(np.zeros((2, 2)), np.stack([_box_corners()] * 2), np.ones(2, bool), -1.0)
 
 
 def test_gradient_matrix_is_numpys_gradient():

@@ -23,12 +23,13 @@ reference's path was moved so that its standing foot neither slides nor hovers,
 physics/anchor.py; balance mode only), how far the balance mode moved its reference to
 follow the walker's standing feet (``follow``: the largest floor-plane offset, cm;
 BalanceConfig.follow_stance) and the MPJPE before that move (``global``: against the
-reference where the input put it, the walker's path error included) and the root-relative one (``local``: each frame's joints
-about its own root in both, the pose error without the path's), what the repaired
-reference asks of its feet (``edge``: the share of its planted frames in which the touching
-sole corners span no polygon, a sole on an edge or a corner; ``CoP out``: how far, cm, the
-centre of pressure its centre of mass needs lies outside the touching soles in the others;
-balance mode on a whole take only, ``MotionReference.support_check``), plus a push test
+reference where the input put it, the walker's path error included) and the root-relative
+one (``local``: each frame's joints about its own root in both, the pose error without the
+path's), what the repaired reference asks of its feet (``edge``: the share of its planted
+frames in which the touching sole corners span no polygon, a sole on an edge or a corner;
+``CoP out``: how far, cm, the centre of pressure its centre of mass needs lies outside the
+touching soles in the others; balance mode on a whole take only,
+``MotionReference.support_check``), plus a push test
 (``--push N``: N newtons for 0.2 s on the pelvis from the side and from behind, 1 s into the
 take).
 
@@ -422,8 +423,9 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"{np.median([r['mpjpe_global_cm'] for r in totals]):.1f} cm, root-relative "
           f"{np.median([r['mpjpe_local_cm'] for r in totals]):.1f} cm); median sliding ratio "
           f"{np.nanmedian([r['slide_phys'] / max(r['slide_kin'], 1e-9) for r in totals]):.2f}"
-          f"; reference on a sole edge in a median {100 * np.nanmedian([r['edge'] for r in totals]):.0f}% "
-          f"of its planted frames, centre of pressure outside the soles by a median "
+          f"; reference on a sole edge in a median "
+          f"{100 * np.nanmedian([r['edge'] for r in totals]):.0f}% of its planted frames, centre "
+          f"of pressure outside the soles by a median "
           f"{np.nanmedian([r['cop_out_cm'] for r in totals]):.2f} cm")
 
 

@@ -248,16 +248,7 @@ def run_track(args) -> int:
 
 def _support(tracker) -> dict | None:
     check = getattr(tracker.controller, "support_check", lambda: None)()
-    if check is None:
-        return None
-    return {"planted_frames": check.frames, "on_sole_edge_fraction": _finite(check.unsupported),
-            "cop_outside_cm": _finite(check.cop_out_cm),
-            "cop_outside_p95_cm": _finite(check.cop_out_p95_cm)}
-
-
-def _finite(v: float) -> float | None:
-    """JSON has no NaN: an undecided value (no planted frame) is null."""
-    return float(v) if v == v else None
+    return None if check is None else check.to_dict()
 
 
 def _num(v) -> str:

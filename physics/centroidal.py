@@ -103,6 +103,20 @@ class SupportCheck:
     cop_out_cm: float
     cop_out_p95_cm: float
 
+    def to_dict(self) -> dict:
+        """JSON-able, under the names ``walknet track --json`` gives them; NaN becomes None."""
+        def finite(v: float):
+            return None if math.isnan(v) else float(v)
+        return {"planted_frames": self.frames, "on_sole_edge_fraction": finite(self.unsupported),
+                "cop_outside_cm": finite(self.cop_out_cm),
+                "cop_outside_p95_cm": finite(self.cop_out_p95_cm)}
+
+
+def sole_support(corners: np.ndarray, touch_height: float, margin: float):
+    """:func:`support_halfspaces` of the sole corners (C, 3) of one frame (z up, the floor at 0)
+    that lie below ``touch_height``: the support polygon of the feet that touch, or None."""
+    return support_halfspaces(corners[corners[:, 2] < touch_height, :2], margin)
+
 
 def support_check(cop: np.ndarray, corners: np.ndarray, planted: np.ndarray,
                   touch_height: float) -> SupportCheck:
@@ -121,8 +135,7 @@ def support_check(cop: np.ndarray, corners: np.ndarray, planted: np.ndarray,
                          f"{touch_height!r}")
     out, none = [], 0
     for t in np.flatnonzero(planted):
-        pts = corners[t][corners[t, :, 2] < touch_height, :2]
-        support = support_halfspaces(pts, margin=0.0)
+        support = sole_support(corners[t], touch_height, margin=0.0)
         if support is None:
             none += 1
         else:

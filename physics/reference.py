@@ -19,8 +19,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from physics.centroidal import (SupportCheck, cop_shift, lipm_cop, support_check,
-                                support_halfspaces)
+from physics.centroidal import SupportCheck, cop_shift, lipm_cop, sole_support, support_check
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_lock_offsets,
                             flatten_rotations, leg_dofs, lock_feet, plant_offsets, sole_boxes,
                             sole_face_corners, subtree_geoms, toe_bodies)
@@ -205,11 +204,8 @@ class MotionReference:
     def supports(self, touch_height: float) -> list:
         """Per frame, the half-planes of the floor polygon under the sole-face corners that are
         within ``touch_height`` of the floor (None where fewer than three touch)."""
-        out = []
-        for corners in self.sole_corners:
-            pts = corners[corners[:, 2] < touch_height, :2]
-            out.append(support_halfspaces(pts, self.repair.com_shift_config.margin))
-        return out
+        margin = self.repair.com_shift_config.margin
+        return [sole_support(corners, touch_height, margin) for corners in self.sole_corners]
 
     def support_check(self) -> "SupportCheck":
         """How far this (repaired) reference is from what its feet can carry: over the frames

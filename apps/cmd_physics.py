@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -81,6 +82,10 @@ def register(subparsers) -> None:
                    help="with --balance: keep the reference's centre of mass as it is, not "
                         "moved so its centre of pressure lies under the feet "
                         "(RepairConfig.com_shift)")
+    t.add_argument("--pose-smoothing", type=float, default=None, metavar="SECONDS",
+                   help="with --balance on a motion file: smooth the reference's pose over time "
+                        "by a Gaussian of this standard deviation first (default: "
+                        "RepairConfig's, 0.067; 0: off; RepairConfig.pose_smoothing_s)")
     t.add_argument("--no-anchor", action="store_true",
                    help="with --balance: follow the reference's path as given, not moved so its "
                         "standing foot neither slides nor hovers (TrackerConfig.anchor_stance)")
@@ -198,6 +203,12 @@ def run_track(args) -> int:
         if getattr(args, flag) and not args.balance:
             raise UserError(f"--{flag.replace('_', '-')} is a balance-mode repair: give "
                             "--balance")
+    if args.pose_smoothing is not None:
+        if not args.balance:
+            raise UserError("--pose-smoothing is a balance-mode repair: give --balance")
+        if not (math.isfinite(args.pose_smoothing) and args.pose_smoothing >= 0):
+            raise UserError(f"--pose-smoothing must be 0 or more seconds, got "
+                            f"{args.pose_smoothing}")
     if not 0 <= args.lookahead <= MAX_STREAM_LOOKAHEAD:
         raise UserError(f"--lookahead must be 0 to {MAX_STREAM_LOOKAHEAD} frames, got "
                         f"{args.lookahead}")
@@ -206,7 +217,10 @@ def run_track(args) -> int:
                            swing_clearance=TrackerConfig.swing_clearance
                            if args.swing_clearance is None else args.swing_clearance,
                            repair=RepairConfig(plant_feet=not args.no_plant_feet,
-                                               com_shift=not args.no_com_shift),
+                                               com_shift=not args.no_com_shift,
+                                               pose_smoothing_s=RepairConfig.pose_smoothing_s
+                                               if args.pose_smoothing is None
+                                               else args.pose_smoothing),
                            anchor_stance=False if args.no_anchor else None)
     if args.balance and args.generate:
         # A generator can run ahead of the figure (a viewer's per-frame target cannot).

@@ -29,19 +29,23 @@ path's), what the repaired reference asks of its feet (``edge``: the share of it
 frames in which the touching sole corners span no polygon, a sole on an edge or a corner;
 ``CoP out``: how far, cm, the centre of pressure its centre of mass needs lies outside the
 touching soles in the others; balance mode on a whole take only,
-``MotionReference.support_check``), plus a push test
+``MotionReference.support_check``), the balance controller's margin (``CP med`` and ``CP p95``:
+how far, cm, the walker's capture point was from the reference's over the solves, median and
+95th percentile; ``limit``: the share of swing-foot solves whose capture-point step reached
+``BalanceConfig.step_limit``; ``BalanceStats``), plus a push test
 (``--push N``: N newtons for 0.2 s on the pelvis from the side and from behind, 1 s into the
 take).
 
 With ``--generated`` it tracks walks of the shipped checkpoint
 (``walknet/data/default.safetensors``, or ``--checkpoint``) in balance mode (``--mode`` picks
-another) and prints the same columns plus the generator's re-seeds: ``--seconds`` of the default descriptor, of the corners of the labels'
-training range (valence and arousal 1 and 3), of the corners of the whole descriptor space
-(valence and arousal in {0, 4}, direction in {-1, 0, 1}; walk and run), of each signature, and
-one affect transition. The generator runs first and its whole walk is the reference, as for a
-recorded take; ``--stream`` instead feeds it live, frame by frame (no lookahead, as
-``physics.tracking.GeneratorReference`` does). A fall there is the tracker's usual one (mean
-joint deviation from the kinematic input over ``fall_distance``, or the root too low).
+another) and prints the same columns plus the generator's re-seeds: ``--seconds`` of the
+default descriptor, of the corners of the labels' training range (valence and arousal 1 and
+3), of the corners of the whole descriptor space (valence and arousal in {0, 4}, direction in
+{-1, 0, 1}; walk and run), of each signature, and one affect transition. The generator runs
+first and its whole walk is the reference, as for a recorded take; ``--stream`` instead feeds
+it live, frame by frame (no lookahead, as ``physics.tracking.GeneratorReference`` does). A
+fall there is the tracker's usual one (mean joint deviation from the kinematic input over
+``fall_distance``, or the root too low).
 
 ``--hz A,B,...`` sets the balance controller's rate(s), each ``HZ`` or ``HZ/KP/KD`` with the
 servo gains that hold a plan between solves (a lower rate holds each plan longer): the speed run
@@ -210,7 +214,38 @@ def table_row(result, tracker) -> dict:
         "rtf": result.realtime_factor, "duration_s": result.duration_s,
         "path_cm_s": metrics.path_repair(result.anchor, 30.0)["speed_cm_s"],
         **reference_support(tracker),
+        **balance_margin(tracker),
     }
+
+
+def balance_margin(tracker) -> dict:
+    """The balance controller's margin (``BalanceStats``): ``cp_median_cm`` and ``cp_p95_cm``,
+    how far its capture point was from the reference's over the solves, and ``at_limit``, the
+    share of its swing-foot solves whose capture-point step reached ``step_limit``. NaN in the
+    other modes."""
+    stats = getattr(tracker.controller, "stats", None)
+    cp = stats.capture_error_cm() if stats is not None else None
+    if cp is None:
+        return {"cp_median_cm": float("nan"), "cp_p95_cm": float("nan"),
+                "at_limit": float("nan")}
+    return {"cp_median_cm": cp["median"], "cp_p95_cm": cp["p95"],
+            "at_limit": stats.steps_at_limit / stats.steps if stats.steps else float("nan")}
+
+
+def margin_ranking(rows: list[dict]) -> str:
+    """How the walks' falls rank with their capture-point errors (Spearman), as a sentence; ''
+    where fewer than five walks have both, or the falls do not vary."""
+    from scipy.stats import spearmanr
+
+    falls = np.array([r["falls"] for r in rows], float)
+    out = []
+    for key, what in (("cp_median_cm", "median"), ("cp_p95_cm", "95th percentile")):
+        x = np.array([r[key] for r in rows], float)
+        ok = np.isfinite(x)
+        if ok.sum() >= 5 and np.ptp(falls[ok]) > 0 and np.ptp(x[ok]) > 0:
+            out.append(f"{what} {spearmanr(x[ok], falls[ok])[0]:.2f}")
+    return ("; falls rank with the capture-point error's " + ", ".join(out) + " (Spearman)"
+            if out else "")
 
 
 def reference_support(tracker) -> dict:
@@ -260,7 +295,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
               f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
               f"{'assist':>6s} {'RT x':>5s} {'path':>5s} {'follow':>6s} {'global':>7s} "
-              f"{'local':>6s} {'edge':>5s} {'CoP out':>7s}")
+              f"{'local':>6s} {'edge':>5s} {'CoP out':>7s} {'CP med':>6s} {'CP p95':>6s} "
+              f"{'limit':>5s}")
     print(header)
     rows = {mode: [] for mode in modes}
     pushes = {mode: [] for mode in modes}
@@ -279,8 +315,8 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
                   f"{r['slide_phys']:10.1f} {r['slide_phys'] / r['slide_kin']:6.2f} "
                   f"{r['pen_cm']:5.2f} {r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f}"
                   f" {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c {r['mpjpe_global_cm']:6.1f}c"
-                  f" {r['mpjpe_local_cm']:5.1f}c {100 * r['edge']:4.0f}% {r['cop_out_cm']:6.1f}c",
-                  flush=True)
+                  f" {r['mpjpe_local_cm']:5.1f}c {100 * r['edge']:4.0f}% {r['cop_out_cm']:6.1f}c"
+                  f" {_margin_columns(r)}", flush=True)
         if push > 0:
             directions = push_directions(motion)
             for mode in modes:
@@ -296,6 +332,10 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
     print(f"\nsummary over {len(takes)} take(s):")
     for mode in modes:
         print("  " + summary_line(mode, rows[mode], pushes[mode]))
+
+
+def _margin_columns(r: dict) -> str:
+    return (f"{r['cp_median_cm']:5.1f}c {r['cp_p95_cm']:5.1f}c {100 * r['at_limit']:4.0f}%")
 
 
 def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
@@ -317,7 +357,8 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
             f"on {int((local < 5).sum())}); "
             f"sliding median kinematic "
             f"{np.median(kin[both]):.1f} -> physics {np.median(phys[both]):.1f} cm/s (physics "
-            f"lower on {int((phys[both] < kin[both]).sum())} of {int(both.sum())}); penetration max "
+            f"lower on {int((phys[both] < kin[both]).sum())} of {int(both.sum())}); "
+            f"penetration max "
             f"{max(r['pen_max_cm'] for r in rows):.2f} cm; assist median "
             f"{np.median([r['assist'] for r in rows]):.2f} m g; real time x median "
             f"{np.median([r['rtf'] for r in rows]):.1f}")
@@ -326,6 +367,13 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
         line += (f"; reference on a sole edge in a median {100 * np.nanmedian(edge):.0f}% of its "
                  f"planted frames (max {100 * np.nanmax(edge):.0f}%), centre of pressure outside "
                  f"the soles by a median {np.nanmedian([r['cop_out_cm'] for r in rows]):.2f} cm")
+    cp = [r["cp_median_cm"] for r in rows]
+    if np.isfinite(cp).any():
+        line += (f"; capture point off the reference's by a median {np.nanmedian(cp):.1f} cm "
+                 f"(95th percentiles' median "
+                 f"{np.nanmedian([r['cp_p95_cm'] for r in rows]):.1f} cm), steps at the limit "
+                 f"in a median {100 * np.nanmedian([r['at_limit'] for r in rows]):.0f}%"
+                 + margin_ranking(rows))
     if pushes:
         line += f"; pushes survived {sum(pushes)}/{len(pushes)}"
     return line
@@ -391,7 +439,8 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
           f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s} {'follow':>6s} {'global':>7s} "
-          f"{'local':>6s} {'edge':>5s} {'CoP out':>7s}")
+          f"{'local':>6s} {'edge':>5s} {'CoP out':>7s} {'CP med':>6s} {'CP p95':>6s} "
+          f"{'limit':>5s}")
     totals = []
     for name, descs in generated_cases(seconds):
         gen.reset()
@@ -413,7 +462,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
               f"{r['pen_max_cm']:7.2f} {r['assist']:6.2f} {r['rtf']:5.1f} "
               f"{gen.reseeds - reseeds:7d} {r['path_cm_s']:5.1f} {r['follow_max_cm']:5.0f}c "
               f"{r['mpjpe_global_cm']:6.1f}c {r['mpjpe_local_cm']:5.1f}c {100 * r['edge']:4.0f}% "
-              f"{r['cop_out_cm']:6.1f}c", flush=True)
+              f"{r['cop_out_cm']:6.1f}c {_margin_columns(r)}", flush=True)
     whole = sum(r["falls"] == 0 for r in totals)
     print(f"{whole} of {len(totals)} walks tracked to the end without a fall "
           f"({sum(r['drift'] for r in totals)} of {sum(r['falls'] for r in totals)} falls path "
@@ -426,7 +475,9 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"; reference on a sole edge in a median "
           f"{100 * np.nanmedian([r['edge'] for r in totals]):.0f}% of its planted frames, centre "
           f"of pressure outside the soles by a median "
-          f"{np.nanmedian([r['cop_out_cm'] for r in totals]):.2f} cm")
+          f"{np.nanmedian([r['cop_out_cm'] for r in totals]):.2f} cm; capture point off the "
+          f"reference's by a median {np.nanmedian([r['cp_median_cm'] for r in totals]):.1f} cm"
+          + margin_ranking(totals))
 
 
 def main(argv=None) -> int:

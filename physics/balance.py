@@ -210,15 +210,36 @@ class BalanceStats:
     max_solve_time_s: float = 0.0
     last_error: str = ""
     contacts: list[int] = field(default_factory=list)
+    # The balance margin: per solve, how far (m, floor plane) the walker's capture point is from
+    # the reference's (capture_point_error); and of the swing-foot solves (steps), how many
+    # asked for a capture-point step at BalanceConfig.step_limit (steps_at_limit): an error that
+    # one step cannot take up.
+    capture_errors: list[float] = field(default_factory=list)
+    steps: int = 0
+    steps_at_limit: int = 0
 
     @property
     def mean_solve_ms(self) -> float:
         return 1e3 * self.solve_time_s / max(self.solves, 1)
 
+    def capture_error_cm(self) -> dict | None:
+        """Median, 95th percentile and maximum of the capture-point errors, cm (None before a
+        solve). Over 26 generated walks the median ranks with the walks' falls at Spearman 0.84
+        and the 95th percentile at 0.93 (benchmarks/results/generated_balance.txt), where the
+        falls are one noisy count per walk: a continuous measure of how near the walker came to
+        falling."""
+        if not self.capture_errors:
+            return None
+        e = 100.0 * np.asarray(self.capture_errors)
+        return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
+                "max": float(e.max())}
+
     def to_dict(self) -> dict:
         return {"solves": self.solves, "failures": self.failures, "timeouts": self.timeouts,
                 "mean_solve_ms": self.mean_solve_ms, "max_solve_ms": 1e3 * self.max_solve_time_s,
-                "last_error": self.last_error}
+                "last_error": self.last_error, "capture_error_cm": self.capture_error_cm(),
+                "steps_at_limit_fraction": (self.steps_at_limit / self.steps if self.steps
+                                            else None)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -398,6 +419,27 @@ def step_offset(com_err, com_vel_err, stance_err, omega: float, t_land: float,
     return off * (limit / n) if n > limit else off
 
 
+def lipm_omega(com_height: float, gravity: float = 9.81, min_height: float = 0.3) -> float:
+    """The linear inverted pendulum's natural frequency ``sqrt(g / h)`` (1/s) for a centre of
+    mass ``com_height`` m above the feet, the height held at least ``min_height`` (a crouching
+    or falling walker would otherwise make the frequency blow up)."""
+    return math.sqrt(gravity / max(com_height, min_height))
+
+
+def capture_point_error(com, com_vel, ref_com, ref_com_vel, omega: float) -> np.ndarray:
+    """(2,) floor-plane offset (m) of the walker's capture point from the reference's.
+
+    The capture point (Pratt et al. 2006; the divergent component of motion of Englsberger et
+    al. 2011) is ``xi = c + c' / omega`` on the linear inverted pendulum: where a foot must be
+    for the centre of mass to come to rest over it. An error in it grows as ``exp(omega t)``
+    unless the centre of pressure or a step takes it up, so it says how far the walker is from
+    falling off the reference's motion, in metres of stepping. com, com_vel, ref_com,
+    ref_com_vel: (3,) world, z up."""
+    e = (np.asarray(com, float)[:2] - np.asarray(ref_com, float)[:2]
+         + (np.asarray(com_vel, float)[:2] - np.asarray(ref_com_vel, float)[:2]) / omega)
+    return e
+
+
 # --------------------------------------------------------------------------------------------
 # The controller
 
@@ -542,6 +584,10 @@ class BalanceController:
         h = data.qfrc_bias - data.qfrc_passive
         com = data.subtree_com[self.root_body].copy()
         com_vel = data.subtree_linvel[self.root_body].copy()
+        ground = ref.foot_pos[:, 2].min() if ref.foot_pos is not None else 0.0
+        omega = lipm_omega(ref.com[2] - ground, -m.opt.gravity[2])
+        err = capture_point_error(com, com_vel, ref.com, ref.com_vel, omega)
+        self.stats.capture_errors.append(math.hypot(err[0], err[1]))
 
         pos, normal, body = self.floor_contacts(data)
         nc = len(pos)
@@ -573,7 +619,7 @@ class BalanceController:
 
         self._joint_rows(rows, data, ref, stance)
         if cfg.w_foot > 0 and ref.foot_pos is not None:
-            self._foot_rows(rows, data, ref, stance, com, com_vel)
+            self._foot_rows(rows, data, ref, stance, com, com_vel, omega)
         # Centre of mass: m a_com = sum f + m g (Newton, exact); horizontally weighted up by
         # com_horizontal (see BalanceConfig).
         a_com = ref.com_acc + cfg.com_kp * (ref.com - com) + cfg.com_kd * (ref.com_vel - com_vel)
@@ -645,7 +691,7 @@ class BalanceController:
         rows.add_diagonal(w, a_des)
 
     def _foot_rows(self, rows: "Rows", data, ref: ReferenceState, stance: np.ndarray,
-                   com: np.ndarray, com_vel: np.ndarray) -> None:
+                   com: np.ndarray, com_vel: np.ndarray, omega: float) -> None:
         """Swing feet towards the repaired reference pose, landing where balance needs them;
         standing feet towards the reference's orientation only (their contacts hold them, and
         rolling about the contacts lands the heel or lifts it)."""
@@ -655,8 +701,6 @@ class BalanceController:
         n_stance = int(stance.sum())
         if n_stance:
             self._stance_err = (xpos - ref.foot_pos)[stance].sum(axis=0) / n_stance
-        height = max(ref.com[2] - ref.foot_pos[:, 2].min(), 0.3)
-        omega = math.sqrt(-m.opt.gravity[2] / height)
         lift = swing_lift(ref.sole_vel, ref.foot_clearance, self.repair)
         t_land = (ref.time_to_plant if ref.time_to_plant is not None
                   else np.full(len(self.feet), cfg.time_to_land_s))
@@ -676,6 +720,10 @@ class BalanceController:
                 continue
             shift = step_offset(com_err, com_vel_err, self._stance_err, omega,
                                 t_land[f], cfg.step_gain, cfg.step_drift, cfg.step_limit)
+            self.stats.steps += 1
+            # step_offset scales a longer step onto the limit exactly.
+            if cfg.step_limit > 0 and math.hypot(shift[0], shift[1]) >= cfg.step_limit * (1 - 1e-9):
+                self.stats.steps_at_limit += 1
             perr = ref.foot_pos[f] + shift - xpos[f]
             perr[2] += lift[f]
             acc = np.empty(6)
@@ -777,8 +825,8 @@ class BalanceTracking:
         # The tracker's own wrapper of a Motion, not any stream that has a ``motion``.
         if not isinstance(self.tracker.reference, WholeMotion):
             return None
-        motion = self.tracker.reference.motion
-        qpos = motion_to_qpos(self.tracker.layout, motion.rotations, motion.translations,
+        rotations, translations = self.tracker.tracked_pose    # the pose smoothing applied
+        qpos = motion_to_qpos(self.tracker.layout, rotations, translations,
                               self.tracker.height_offset)
         qpos[:, :3] += self.tracker.anchor_offsets     # the tracker's stance anchoring
         return MotionReference(self.tracker.model, qpos, self.tracker.config.fps, self.feet,

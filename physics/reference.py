@@ -473,13 +473,14 @@ class StreamReference:
         # planting repair fades in before a landing the stream has not shown yet, and re-solving
         # its inverse kinematics over the window every frame cost 7 ms a frame (the balance
         # tracker's real-time factor on the default checkpoint's walk fell from 6.0 to 2.5);
-        # the centre-of-mass re-planning needs the accelerations ahead of the newest frame.
+        # the centre-of-mass re-planning needs the accelerations ahead of the newest frame, and
+        # the pose smoothing the frames after each one.
         repair = repair or RepairConfig()
         if repair.foot_lock:
             log.info("foot_lock is not applied to a live stream (no landing frame to lock to)")
-        if repair.foot_lock or repair.plant_feet or repair.com_shift:
+        if repair.foot_lock or repair.plant_feet or repair.com_shift or repair.pose_smoothing_s:
             repair = dataclasses.replace(repair, foot_lock=False, plant_feet=False,
-                                         com_shift=False)
+                                         com_shift=False, pose_smoothing_s=0.0)
         self.model, self.fps, self.feet, self.repair = model, float(fps), feet, repair
         self.window = int(window)
         self._frames: list[np.ndarray] = []

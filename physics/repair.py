@@ -6,6 +6,10 @@ little higher than the model's, or rolled), a planted foot slides, a foot dips b
 Tracked literally, a landing foot that fast brakes the whole body through friction. The tracking
 controller therefore follows a repaired reference and the metrics report the difference:
 
+* a whole Motion's pose is smoothed over time first, by a Gaussian of a couple of frames
+  (``smooth_pose``, ``RepairConfig.pose_smoothing_s``; balance mode, not on a live stream): a
+  generated walk's joint angles jitter from frame to frame with the FCRBM's sampled hidden
+  units, which no body follows;
 * a swing foot that moves fast in the floor plane is lifted, so it touches down only once it has
   slowed, and a fast one keeps a minimum clearance (recorded swings skim the floor by
   millimetres, and a toe that catches it trips the body) (``swing_lift``); the PD and assist
@@ -40,7 +44,7 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import gaussian_filter1d, uniform_filter1d
 
 from physics.centroidal import CopShiftConfig
 
@@ -114,15 +118,55 @@ class RepairConfig:
     # instead of 108, MPJPE (median of nine starts' medians) 12.4 cm instead of 12.7.
     com_shift: bool = True
     com_shift_config: CopShiftConfig = field(default_factory=CopShiftConfig)
+    # The whole Motion's pose smoothed over time before anything else (smooth_pose): a Gaussian
+    # of pose_smoothing_s seconds' standard deviation on the local joint rotations and
+    # translations (0: off). Balance mode on a whole Motion, not on a live stream. Why: the
+    # FCRBM samples its hidden units every frame, and its joint angles jitter from frame to
+    # frame in ways a body cannot follow. On the 26 generated walks of bench_balance.py
+    # --generated (20 s) at 2 frames (0.067 s) the walker's capture point stayed nearer the
+    # reference's in 19 of them (median capture-point error 2.5 cm lower per walk; Wilcoxon
+    # p = 0.007) and they fell 162 times instead of 187 (from start frames 7 and 15: 187 and
+    # 167 against 188 and 199); 1.5 frames: 20 of 26 lower (1.3 cm), 183 falls; 3 frames: 15
+    # (1.1 cm, p = 0.24), 162 falls. On the 22 recorded walks of tracking_table.txt, whose
+    # capture it hardly changes: the same 3 falls, the capture-point error lower on 15 of 22
+    # (0.5 cm, p = 0.42).
+    pose_smoothing_s: float = 2.0 / 30.0
 
     def __post_init__(self):
         for name in ("lift_gain", "lift_speed", "lift_max", "min_clearance", "clear_speed",
                      "plant_height", "plant_speed", "early_landing_s", "early_landing_height",
                      "floor_window_s", "lock_limit", "lock_iterations", "lock_damping",
-                     "plant_limit", "plant_fade_s", "flat_max_deg"):
+                     "plant_limit", "plant_fade_s", "flat_max_deg", "pose_smoothing_s"):
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0:
                 raise ValueError(f"RepairConfig.{name} must be a non-negative number, got {v}")
+
+
+def smooth_pose(rotations: np.ndarray, translations: np.ndarray, sigma: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """A pose sequence smoothed over time by a Gaussian of ``sigma`` frames (standard deviation;
+    0 returns copies): local joint rotations (T, J, 4) unit quaternions, each joint's made
+    sign-continuous over time (q and -q are one rotation) before it is filtered and
+    renormalised, and translations (T, J, 3). The ends are extended with their first and last
+    frame, so a held pose stays held."""
+    rotations = np.asarray(rotations, dtype=float)
+    translations = np.asarray(translations, dtype=float)
+    if rotations.ndim != 3 or rotations.shape[2] != 4 or translations.shape != (
+            rotations.shape[0], rotations.shape[1], 3):
+        raise ValueError(f"smooth_pose needs rotations (T, J, 4) and translations (T, J, 3), "
+                         f"got {rotations.shape} and {translations.shape}")
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise ValueError(f"smooth_pose: sigma must be a number of frames >= 0, got {sigma}")
+    q = rotations.copy()
+    if sigma == 0 or len(q) < 2:
+        return q, translations.copy()
+    # Each frame's sign follows its predecessor's, so the filter never averages q with -q.
+    flips = np.sum(q[1:] * q[:-1], axis=-1) < 0                       # (T-1, J)
+    sign = np.where(np.cumsum(flips, axis=0) % 2 == 1, -1.0, 1.0)
+    q[1:] *= sign[..., None]
+    q = gaussian_filter1d(q, sigma, axis=0, mode="nearest")
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q, gaussian_filter1d(translations, sigma, axis=0, mode="nearest")
 
 
 def swing_lift(sole_vel: np.ndarray, clearance: np.ndarray, config: RepairConfig,

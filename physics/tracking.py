@@ -79,7 +79,7 @@ from physics.anchor import AnchorConfig, StanceAnchor
 from physics.frames import (motion_to_qpos, pose_to_qpos, qpos_to_motion, qpos_to_pose,
                            vec_from_mj)
 from physics.mjcf import ASSIST_DOFS, Humanoid, HumanoidConfig, build_humanoid, load_humanoid
-from physics.repair import RepairConfig, SwingClearance
+from physics.repair import RepairConfig, SwingClearance, smooth_pose
 from walknet.bvh import Motion, Pose, Skeleton
 
 log = logging.getLogger(__name__)
@@ -554,10 +554,15 @@ class Tracker:
         self._ahead: deque = deque()
         # A Motion's frames as qpos, converted at once (see _target_qpos); placed below.
         self._targets = None
+        # The whole Motion's rotations and translations as tracked: the balance mode's pose
+        # smoothing applied (RepairConfig.pose_smoothing_s); None for a stream.
+        self.tracked_pose: tuple[np.ndarray, np.ndarray] | None = None
         if isinstance(self.reference, MotionReference):
             mo = self.reference.motion
-            self._targets = motion_to_qpos(self.layout, mo.rotations, mo.translations,
-                                           unwrap=False)
+            t0 = time.perf_counter()
+            self.tracked_pose = self._smoothed(mo.rotations, mo.translations)
+            self.wall_s += time.perf_counter() - t0     # a repair counts as tracking
+            self._targets = motion_to_qpos(self.layout, *self.tracked_pose, unwrap=False)
         first = self._next_pose()
         self.first_pose = first
         q0 = pose_to_qpos(self.layout, first) if self._targets is None else self._targets[0].copy()
@@ -591,6 +596,14 @@ class Tracker:
         if second:
             v0 = self._velocity(q0, second[0])
         self._reset_to(*self._start_state(0.0, q0, v0))
+
+    def _smoothed(self, rotations: np.ndarray, translations: np.ndarray):
+        """A whole Motion's pose as the mode tracks it: smoothed over time in balance mode
+        (physics.repair.smooth_pose), as given otherwise."""
+        seconds = (self.config.repair or RepairConfig()).pose_smoothing_s
+        if self.mode != "balance" or seconds <= 0:
+            return rotations, translations
+        return smooth_pose(rotations, translations, seconds * self.config.fps)
 
     # ---- public -----------------------------------------------------------------------------
 

@@ -12,19 +12,21 @@ from __future__ import annotations
 import copy
 import dataclasses
 import logging
+import math
 
 import mujoco
 import numpy as np
 import pytest
 
-from physics.balance import (BalanceConfig, BalanceController, Rows, pyramid_basis,
-                             pyramid_basis_batch, step_offset)
+from physics.balance import (BalanceConfig, BalanceController, BalanceStats, Rows,
+                             capture_point_error, lipm_omega, pyramid_basis, pyramid_basis_batch,
+                             step_offset)
 from physics.mjcf import build_humanoid, load_humanoid
 from physics.qp import CondensedQP, condense, reduced_objective
 from physics.reference import LandingPredictor, MotionReference, StreamReference
 from physics.repair import (RepairConfig, flatten_rotations, floor_lift, foot_bodies,
                             foot_lock_offsets, leg_dofs, lock_feet, plant_offsets, planted_feet,
-                            swing_lift)
+                            smooth_pose, swing_lift)
 from physics.tracking import Tracker, TrackerConfig
 from walknet.synthetic import make_walk
 
@@ -236,6 +238,36 @@ def test_step_offset_grows_with_the_time_to_touchdown_and_is_clipped():
     assert early[2] == 0.0
     big = step_offset(z, 10 * fast, z, 3.3, 0.4, limit=0.3)
     assert np.linalg.norm(big) == pytest.approx(0.3)
+
+
+def test_capture_point_error_is_position_plus_velocity_over_the_pendulum_frequency():
+    z = np.zeros(3)
+    np.testing.assert_allclose(capture_point_error(z, z, z, z, 3.3), [0.0, 0.0])
+    ahead = np.array([0.1, 0.0, 0.5])             # 10 cm ahead; the height does not count
+    np.testing.assert_allclose(capture_point_error(ahead, z, z, z, 3.3), [0.1, 0.0])
+    # 0.33 m/s too fast sideways is as far from capturable as 10 cm off at omega 3.3 1/s.
+    fast = np.array([0.0, 0.33, 0.0])
+    np.testing.assert_allclose(capture_point_error(z, fast, z, z, 3.3), [0.0, 0.1])
+    # The reference's own motion is subtracted: moving as the reference moves is no error.
+    np.testing.assert_allclose(capture_point_error(ahead, fast, ahead, fast, 3.3), [0.0, 0.0])
+
+
+def test_pendulum_frequency_holds_the_height_at_its_floor():
+    assert lipm_omega(0.981, 9.81) == pytest.approx(math.sqrt(10.0))
+    assert lipm_omega(0.1) == lipm_omega(-1.0) == pytest.approx(math.sqrt(9.81 / 0.3))
+
+
+def test_balance_stats_report_the_capture_error_and_steps_at_the_limit():
+    st = BalanceStats()
+    assert st.to_dict()["capture_error_cm"] is None
+    assert st.to_dict()["steps_at_limit_fraction"] is None
+    st.capture_errors += [0.01, 0.02, 0.03, 0.50]
+    st.steps, st.steps_at_limit = 4, 1
+    d = st.to_dict()
+    assert d["capture_error_cm"]["median"] == pytest.approx(2.5)
+    assert d["capture_error_cm"]["max"] == pytest.approx(50.0)
+    assert 3.0 < d["capture_error_cm"]["p95"] <= 50.0
+    assert d["steps_at_limit_fraction"] == 0.25
 
 
 def test_swing_lift_raises_fast_and_skimming_feet_only():
@@ -471,6 +503,40 @@ def test_repair_config_refuses_negative_values():
         RepairConfig(plant_limit=float("nan"))
     with pytest.raises(ValueError, match="flat_max_deg"):
         RepairConfig(flat_max_deg=-1.0)
+    with pytest.raises(ValueError, match="pose_smoothing_s"):
+        RepairConfig(pose_smoothing_s=-0.1)
+
+
+def test_pose_smoothing_takes_out_frame_to_frame_jitter_and_keeps_slow_motion():
+    T = 90
+    t = np.arange(T) / 30.0
+    angle = 0.4 * np.sin(2 * np.pi * 1.0 * t) + 0.05 * (-1.0) ** np.arange(T)   # 1 Hz + jitter
+    q = np.zeros((T, 2, 4))
+    q[:, 0, 2], q[:, 0, 3] = np.sin(angle / 2), np.cos(angle / 2)            # about z
+    q[:, 1, 3] = 1.0
+    q[1::2, 1] *= -1.0          # the same rotation written as -q every other frame
+    tr = np.zeros((T, 2, 3))
+    tr[:, 0, 0] = np.linspace(0.0, 1.0, T) + 0.01 * (-1.0) ** np.arange(T)
+    qs, ts = smooth_pose(q, tr, sigma=2.0)
+    np.testing.assert_allclose(np.linalg.norm(qs, axis=-1), 1.0)
+    smoothed = 2 * np.arctan2(qs[:, 0, 2], qs[:, 0, 3])
+    inner = slice(10, -10)
+    # The jitter (15 Hz) is gone: frame-to-frame curvature 0.2 rad before, about the 1 Hz
+    # swing's own 0.018 after; the swing is kept to within a few hundredths.
+    assert np.abs(np.diff(angle[inner], 2)).max() > 0.15
+    assert np.abs(np.diff(smoothed[inner], 2)).max() < 0.02
+    np.testing.assert_allclose(smoothed[inner], 0.4 * np.sin(2 * np.pi * t[inner]), atol=0.04)
+    # -q is q: the flipped identity stays the identity rather than averaging to nothing.
+    np.testing.assert_allclose(np.abs(qs[:, 1, 3]), 1.0)
+    np.testing.assert_allclose(ts[inner, 0, 0], np.linspace(0.0, 1.0, T)[inner], atol=1e-3)
+    # Zero frames: unchanged copies.
+    q0, t0 = smooth_pose(q, tr, 0.0)
+    np.testing.assert_array_equal(q0, q)
+    assert q0 is not q
+    with pytest.raises(ValueError, match="sigma"):
+        smooth_pose(q, tr, -1.0)
+    with pytest.raises(ValueError, match=r"\(T, J, 4\)"):
+        smooth_pose(q[..., :3], tr, 1.0)
 
 
 def test_balance_config_refuses_bad_values():
@@ -684,6 +750,24 @@ def test_balance_is_a_tracker_mode_that_applies_joint_torques_only(humanoid_xml)
     assert np.all(tracker.model.actuator_gainprm[tracker.servos, 0] == 0.0)
 
 
+def test_the_balance_mode_tracks_a_whole_motion_smoothed_and_judges_it_as_given(humanoid_xml):
+    walk = make_walk(seconds=1.0)
+    smooth = Tracker(humanoid_xml, walk, TrackerConfig(mode="balance"))
+    rot, _ = smooth.tracked_pose
+    turned = 2 * np.arccos(np.clip(np.abs(np.sum(rot * walk.rotations, axis=-1)), 0.0, 1.0))
+    assert 1e-3 < turned.max() < 0.2            # radians: a couple of frames' blur
+    sharp_cfg = TrackerConfig(mode="balance", repair=RepairConfig(pose_smoothing_s=0.0))
+    sharp = Tracker(humanoid_xml, walk, sharp_cfg)
+    np.testing.assert_array_equal(sharp.tracked_pose[0], walk.rotations)
+    # The controller's reference is built from the smoothed pose, the metrics' from the input.
+    assert np.abs(smooth.controller._reference.qpos - sharp.controller._reference.qpos).max() > 0
+    result = smooth.run(max_frames=5)
+    np.testing.assert_allclose(result.kinematic.rotations, walk.rotations[:6])
+    # Other modes track the Motion as given.
+    pd = Tracker(humanoid_xml, walk, TrackerConfig(mode="pd"))
+    np.testing.assert_array_equal(pd.tracked_pose[0], walk.rotations)
+
+
 def test_balance_starts_and_resets_on_the_repaired_reference(humanoid_xml):
     # Started on the frames as given, a foot the repair plants a centimetre lower (or flatter)
     # would land with an impact in the first substeps.
@@ -786,6 +870,23 @@ def test_the_balance_mode_follows_a_walker_that_stands_off_its_path(humanoid_xml
                                np.broadcast_to(bt.follow[:2], given.foot_pos[:, :2].shape))
     result = tracker.run()
     assert result.follow.shape == (result.physics.num_frames, 3)
+
+
+def test_every_solve_records_the_capture_error_and_steps_count_against_their_limit(
+        humanoid_xml):
+    walk = make_walk(seconds=1.5)
+    tracker, _ = _track(humanoid_xml, walk, "balance", 40)
+    st = tracker.controller.stats
+    assert len(st.capture_errors) == st.solves
+    assert all(0.0 <= e < 1.0 for e in st.capture_errors)
+    assert min(st.capture_errors) < 0.01          # started on the reference's state
+    assert st.steps > 0                           # it swings its feet
+    # A step limit of a tenth of a millimetre: nearly every capture-point step reaches it.
+    tight = BalanceConfig(solve_timeout_s=10.0, step_limit=1e-4)
+    tracker, _ = _track(humanoid_xml, walk, "balance", 40, config=tight)
+    st_tight = tracker.controller.stats
+    assert st_tight.steps_at_limit >= 0.9 * st_tight.steps
+    assert st.steps_at_limit < 0.5 * st.steps     # the default limit (0.8 m) cuts fewer short
 
 
 def test_not_following_the_stance_pulls_the_walker_back_onto_its_path(humanoid_xml):

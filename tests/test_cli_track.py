@@ -66,6 +66,8 @@ def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(t
     doc = run_json([str(take), "--balance", "--seconds", "1"], tmp_path, capsys)
     assert doc["mode"] == "balance" and doc["repair"]["plant_feet"] is True
     assert doc["balance_solver"]["solves"] > 0
+    assert doc["balance_solver"]["capture_error_cm"]["p95"] >= 0.0
+    assert 0.0 <= doc["balance_solver"]["steps_at_limit_fraction"] <= 1.0
     assert doc["repair"]["com_shift"] is True
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-plant-feet"], tmp_path, capsys)
     assert doc["repair"]["plant_feet"] is False and doc["repair"]["com_shift"] is True
@@ -80,6 +82,10 @@ def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(t
     assert support["cop_outside_cm"] >= 0.0
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-anchor"], tmp_path, capsys)
     assert doc["anchored"] is False and doc["path_repair"]["max_cm"] == 0.0
+    assert doc["repair"]["pose_smoothing_s"] == pytest.approx(2 / 30)
+    doc = run_json([str(take), "--balance", "--seconds", "1", "--pose-smoothing", "0"], tmp_path,
+                   capsys)
+    assert doc["repair"]["pose_smoothing_s"] == 0.0
 
 
 def test_pd_and_assist_follow_the_path_as_given(take, tmp_path, capsys):
@@ -121,6 +127,8 @@ def test_track_a_live_generator(tmp_path, capsys):
     (["WALK", "--json", "x.json", "--no-plant-feet"], "give --balance"),
     (["WALK", "--json", "x.json", "--no-com-shift"], "give --balance"),
     (["WALK", "--json", "x.json", "--no-anchor"], "give --balance"),
+    (["WALK", "--json", "x.json", "--pose-smoothing", "0.1"], "give --balance"),
+    (["WALK", "--json", "x.json", "--balance", "--pose-smoothing", "-1"], "0 or more seconds"),
     (["--generate", "--seconds", "1", "--json", "x.json", "--lookahead", "-1"],
      "--lookahead must be"),
 ])

@@ -31,7 +31,8 @@ TAKES = {"dataset-1_walk_normal_001": dict(speed=1.2, seed=5),
 # take, and its parts where the reference plants no foot. Settings, versions and labels may hold
 # None as "not set" / "unknown".
 MAY_BE_NONE = {"foot_slide_cm_s", "slide_change_pct", "slide_cut", "reference_support",
-               "on_sole_edge_fraction", "cop_outside_cm", "cop_outside_p95_cm"}
+               "on_sole_edge_fraction", "cop_outside_cm", "cop_outside_p95_cm",
+               "steps_at_limit_fraction"}
 DESCRIPTIVE = ("/settings/", "/versions/", "/label/")
 
 

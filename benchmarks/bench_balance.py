@@ -51,7 +51,8 @@ fall there is the tracker's usual one (mean joint deviation from the kinematic i
 servo gains that hold a plan between solves (a lower rate holds each plan longer): the speed run
 prints one balance row per rate side by side (``--hz 100,50/200/30``: the default against the
 faster setting the balance issue measured); the tables use the first. ``--foot-lock`` turns on
-the foot-lock reference repair (``RepairConfig.foot_lock``) for the tables.
+the foot-lock reference repair (``RepairConfig.foot_lock``) for the tables, ``--pose-smoothing
+SECONDS`` the pose smoothing of whole takes (``RepairConfig.pose_smoothing_s``).
 
 Without ``--take`` a procedural walk on the synthetic skeleton is used (no ../shared needed).
 BLAS is held to one thread, as the controller itself does. Other processes on the machine move
@@ -82,6 +83,7 @@ AIM = 10.0
 
 FOOT_LOCK = False    # --foot-lock: the balance mode's reference repair holds planted feet
 LOOKAHEAD = 0        # --lookahead: frames a live stream runs ahead (BalanceConfig.stream_lookahead)
+POSE_SMOOTHING = 0.0  # --pose-smoothing: seconds (RepairConfig.pose_smoothing_s)
 
 
 def parse_rate(text: str) -> dict:
@@ -104,8 +106,8 @@ def mode_config(mode: str, rate: dict | None = None, offline: bool = False) -> T
         cfg.balance = BalanceConfig(**(rate or {}), **({"solve_timeout_s": math.inf}
                                                         if offline else {}),
                                     stream_lookahead=LOOKAHEAD)
-    if mode == "balance" and FOOT_LOCK:
-        cfg.repair = RepairConfig(foot_lock=True)
+    if mode == "balance" and (FOOT_LOCK or POSE_SMOOTHING):
+        cfg.repair = RepairConfig(foot_lock=FOOT_LOCK, pose_smoothing_s=POSE_SMOOTHING)
     return cfg
 
 
@@ -434,7 +436,8 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
     print(f"generated walks of {checkpoint or 'the shipped checkpoint'}, {seconds:g} s each, "
           f"{mode} mode"
           f" ({'live stream' if stream else 'whole walk as reference'}"
-          f"{', foot lock' if FOOT_LOCK else ''})")
+          f"{', foot lock' if FOOT_LOCK else ''}"
+          f"{f', pose smoothing {POSE_SMOOTHING:g} s' if POSE_SMOOTHING else ''})")
     print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'drift':>5s} {'MPJPE':>7s} "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
@@ -507,11 +510,17 @@ def main(argv=None) -> int:
                     help="with --generated: the checkpoint (default the shipped one)")
     ap.add_argument("--foot-lock", action="store_true",
                     help="balance mode with the foot-lock reference repair")
+    ap.add_argument("--pose-smoothing", type=float, default=0.0, metavar="SECONDS",
+                    help="balance mode on whole takes: smooth the reference's pose over time "
+                         "first (RepairConfig.pose_smoothing_s; default 0, off)")
     ap.add_argument("--unbounded-gains", action="store_true",
                     help="with --generated: GeneratorConfig(bound_gains=False)")
     args = ap.parse_args(argv)
-    global FOOT_LOCK, LOOKAHEAD
+    global FOOT_LOCK, LOOKAHEAD, POSE_SMOOTHING
     FOOT_LOCK = args.foot_lock
+    if not (math.isfinite(args.pose_smoothing) and args.pose_smoothing >= 0):
+        ap.error(f"--pose-smoothing must be 0 or more seconds, got {args.pose_smoothing}")
+    POSE_SMOOTHING = args.pose_smoothing
     if not 0 <= args.lookahead <= 30:
         ap.error(f"--lookahead must be 0 to 30 frames, got {args.lookahead}")
     LOOKAHEAD = args.lookahead

@@ -6,10 +6,10 @@ little higher than the model's, or rolled), a planted foot slides, a foot dips b
 Tracked literally, a landing foot that fast brakes the whole body through friction. The tracking
 controller therefore follows a repaired reference and the metrics report the difference:
 
-* a whole Motion's pose is smoothed over time first, by a Gaussian of a couple of frames
-  (``smooth_pose``, ``RepairConfig.pose_smoothing_s``; balance mode, not on a live stream): a
-  generated walk's joint angles jitter from frame to frame with the FCRBM's sampled hidden
-  units, which no body follows;
+* optionally (``RepairConfig.pose_smoothing_s``) a whole Motion's pose is smoothed over time
+  first, by a Gaussian of a couple of frames (``smooth_pose``; balance mode, not on a live
+  stream): a generated walk's joint angles jitter from frame to frame with the FCRBM's sampled
+  hidden units, which no body follows;
 * a swing foot that moves fast in the floor plane is lifted, so it touches down only once it has
   slowed, and a fast one keeps a minimum clearance (recorded swings skim the floor by
   millimetres, and a toe that catches it trips the body) (``swing_lift``); the PD and assist
@@ -120,17 +120,22 @@ class RepairConfig:
     com_shift_config: CopShiftConfig = field(default_factory=CopShiftConfig)
     # The whole Motion's pose smoothed over time before anything else (smooth_pose): a Gaussian
     # of pose_smoothing_s seconds' standard deviation on the local joint rotations and
-    # translations (0: off). Balance mode on a whole Motion, not on a live stream. Why: the
-    # FCRBM samples its hidden units every frame, and its joint angles jitter from frame to
-    # frame in ways a body cannot follow. On the 26 generated walks of bench_balance.py
-    # --generated (20 s) at 2 frames (0.067 s) the walker's capture point stayed nearer the
-    # reference's in 19 of them (median capture-point error 2.5 cm lower per walk; Wilcoxon
-    # p = 0.007) and they fell 162 times instead of 187 (from start frames 7 and 15: 187 and
-    # 167 against 188 and 199); 1.5 frames: 20 of 26 lower (1.3 cm), 183 falls; 3 frames: 15
-    # (1.1 cm, p = 0.24), 162 falls. On the 22 recorded walks of tracking_table.txt, whose
-    # capture it hardly changes: the same 3 falls, the capture-point error lower on 15 of 22
-    # (0.5 cm, p = 0.42).
-    pose_smoothing_s: float = 2.0 / 30.0
+    # translations (0: off, the default). Balance mode on a whole Motion, not on a live stream.
+    # For a generated walk: the FCRBM samples its hidden units every frame, and its joint angles
+    # jitter from frame to frame in ways a body cannot follow. On the 26 generated walks of
+    # bench_balance.py --generated (20 s) at 2 frames (0.067 s) the walker's capture point
+    # stayed nearer the reference's in 19 of them (median capture-point error 2.5 cm lower per
+    # walk; Wilcoxon p = 0.007); they fell 162 times instead of 187 (from start frames 7 and 15:
+    # 187 and 167 against 188 and 199; 60 s each: 568 against 603, 4 of 26 without a fall
+    # against 3); 1.5 frames: 20 of 26 lower (1.3 cm), 183 falls; 3 frames: 15 (1.1 cm,
+    # p = 0.24), 162 falls. Off by default because it costs recorded walks, whose capture needs
+    # no smoothing, their push recovery: on the 22 recorded walks of tracking_table.txt from
+    # start frames 0, 7 and 15, 59 of 66 runs without a fall against 61 and 100 of 132 pushes
+    # (150 N) survived against 119 (from start 0 alone: 32 of 44 against 41). Smoothing only the
+    # reference's derived accelerations instead (1.5 and 3 frames) left the generated walks'
+    # falls at 180 and 185, and smoothing the stance anchoring's offsets (physics/anchor.py;
+    # 2 and 4 frames) at 192 and 208.
+    pose_smoothing_s: float = 0.0
 
     def __post_init__(self):
         for name in ("lift_gain", "lift_speed", "lift_max", "min_clearance", "clear_speed",

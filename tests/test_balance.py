@@ -697,7 +697,9 @@ def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):
     assert state.time_to_plant.shape == (len(feet),)
     # They look ahead of the stream: off for a live one.
     assert not stream.repair.plant_feet
-    assert not StreamReference(hum.model, walk.fps, feet, RepairConfig(com_shift=True)).repair.com_shift
+    looking = RepairConfig(com_shift=True, pose_smoothing_s=0.1)
+    assert not StreamReference(hum.model, walk.fps, feet, looking).repair.com_shift
+    assert StreamReference(hum.model, walk.fps, feet, looking).repair.pose_smoothing_s == 0.0
     full = MotionReference(hum.model, qpos, walk.fps, feet,
                            RepairConfig(com_shift=False)).at(4.5 / walk.fps)
     # The floor and planting repairs see different windows: the root's height and the legs may
@@ -752,12 +754,12 @@ def test_balance_is_a_tracker_mode_that_applies_joint_torques_only(humanoid_xml)
 
 def test_the_balance_mode_tracks_a_whole_motion_smoothed_and_judges_it_as_given(humanoid_xml):
     walk = make_walk(seconds=1.0)
-    smooth = Tracker(humanoid_xml, walk, TrackerConfig(mode="balance"))
+    smooth_cfg = TrackerConfig(mode="balance", repair=RepairConfig(pose_smoothing_s=2 / 30))
+    smooth = Tracker(humanoid_xml, walk, smooth_cfg)
     rot, _ = smooth.tracked_pose
     turned = 2 * np.arccos(np.clip(np.abs(np.sum(rot * walk.rotations, axis=-1)), 0.0, 1.0))
     assert 1e-3 < turned.max() < 0.2            # radians: a couple of frames' blur
-    sharp_cfg = TrackerConfig(mode="balance", repair=RepairConfig(pose_smoothing_s=0.0))
-    sharp = Tracker(humanoid_xml, walk, sharp_cfg)
+    sharp = Tracker(humanoid_xml, walk, TrackerConfig(mode="balance"))     # off by default
     np.testing.assert_array_equal(sharp.tracked_pose[0], walk.rotations)
     # The controller's reference is built from the smoothed pose, the metrics' from the input.
     assert np.abs(smooth.controller._reference.qpos - sharp.controller._reference.qpos).max() > 0

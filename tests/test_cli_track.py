@@ -82,10 +82,10 @@ def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(t
     assert support["cop_outside_cm"] >= 0.0
     doc = run_json([str(take), "--balance", "--seconds", "1", "--no-anchor"], tmp_path, capsys)
     assert doc["anchored"] is False and doc["path_repair"]["max_cm"] == 0.0
-    assert doc["repair"]["pose_smoothing_s"] == pytest.approx(2 / 30)
-    doc = run_json([str(take), "--balance", "--seconds", "1", "--pose-smoothing", "0"], tmp_path,
-                   capsys)
     assert doc["repair"]["pose_smoothing_s"] == 0.0
+    doc = run_json([str(take), "--balance", "--seconds", "1", "--pose-smoothing", "0.067"],
+                   tmp_path, capsys)
+    assert doc["repair"]["pose_smoothing_s"] == pytest.approx(0.067)
 
 
 def test_pd_and_assist_follow_the_path_as_given(take, tmp_path, capsys):

@@ -254,10 +254,13 @@ def run_track(args) -> int:
 
         write_bvh(args.out, result.physics)
     p, k = doc["physics"], doc["kinematic"]
+    cp = (doc.get("balance_solver") or {}).get("capture_error_cm")
+    margin = (f", capture point {cp['median']:.1f} cm off the reference's (median; 95th "
+              f"percentile {cp['p95']:.1f})" if cp else "")
     print(f"tracked {doc['duration_s']:.1f} s ({doc['mode']}): {p['falls']} falls, MPJPE "
           f"{p['mpjpe_cm']:.2f} cm, foot slide {_num(k['foot_slide_cm_s'])} -> "
-          f"{_num(p['foot_slide_cm_s'])} cm/s, assist share {p['assist_share']:.3f}, "
-          f"{doc['realtime_factor']:.1f}x real time")
+          f"{_num(p['foot_slide_cm_s'])} cm/s, assist share {p['assist_share']:.3f}"
+          f"{margin}, {doc['realtime_factor']:.1f}x real time")
     return 0
 
 

@@ -63,7 +63,11 @@ def test_the_swing_clearance_repair_can_be_turned_off(take, tmp_path, capsys):
 
 def test_balance_reports_the_repair_it_applied_and_each_part_can_be_turned_off(take, tmp_path,
                                                                              capsys):
-    doc = run_json([str(take), "--balance", "--seconds", "1"], tmp_path, capsys)
+    out = tmp_path / "metrics.json"
+    assert main(["track", str(take), "--balance", "--seconds", "1", "--json", str(out),
+                 "--no-progress"]) == 0
+    assert "capture point" in capsys.readouterr().out      # the balance margin, summarised
+    doc = json.loads(out.read_text())
     assert doc["mode"] == "balance" and doc["repair"]["plant_feet"] is True
     assert doc["balance_solver"]["solves"] > 0
     assert doc["balance_solver"]["capture_error_cm"]["p95"] >= 0.0

@@ -125,8 +125,7 @@ class BalanceConfig:
     # component of motion's error (capture-point stepping, see step_offset), at most
     # step_limit metres; time_to_land_s when the reference does not say when the foot lands.
     # Measured on the 26 generated walks of bench_balance.py --generated (20 s; 187 falls as
-    # set here, before the pose smoothing of RepairConfig): without stepping (step_gain 0) they
-    # fell 429 times. In the 0.6 s before a fall the capture-point error is 0.3-0.5 m and the
+    # set here): without stepping (step_gain 0) they fell 429 times. In the 0.6 s before a fall the capture-point error is 0.3-0.5 m and the
     # step asked for reaches step_limit in 50-60% of the solves (elsewhere 0-31%), and on the
     # recorded walk that falls first (turn-right feminine) the error grows from 0.10 to 0.53 m
     # over one 0.5 s stance while the swing foot, aimed 0.45 m off, never lands. None of these

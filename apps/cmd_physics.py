@@ -84,9 +84,9 @@ def register(subparsers) -> None:
                         "(RepairConfig.com_shift)")
     t.add_argument("--pose-smoothing", type=float, default=None, metavar="SECONDS",
                    help="with --balance on a motion file: smooth the reference's pose over time "
-                        "by a Gaussian of this standard deviation first, for a generated walk's "
-                        "frame-to-frame jitter (0.067 measured best; default: 0, off; "
-                        "RepairConfig.pose_smoothing_s)")
+                        "by a Gaussian of this standard deviation first (0.067 measured best on "
+                        "generated walks, worse for recorded walks under pushes; default: 0, "
+                        "off; RepairConfig.pose_smoothing_s)")
     t.add_argument("--no-anchor", action="store_true",
                    help="with --balance: follow the reference's path as given, not moved so its "
                         "standing foot neither slides nor hovers (TrackerConfig.anchor_stance)")

@@ -8,8 +8,8 @@ controller therefore follows a repaired reference and the metrics report the dif
 
 * optionally (``RepairConfig.pose_smoothing_s``) a whole Motion's pose is smoothed over time
   first, by a Gaussian of a couple of frames (``smooth_pose``; balance mode, not on a live
-  stream): a generated walk's joint angles jitter from frame to frame with the FCRBM's sampled
-  hidden units, which no body follows;
+  stream), which softens every fast motion of the reference: generated walks fall less, recorded
+  ones survive fewer pushes;
 * a swing foot that moves fast in the floor plane is lifted, so it touches down only once it has
   slowed, and a fast one keeps a minimum clearance (recorded swings skim the floor by
   millimetres, and a toe that catches it trips the body) (``swing_lift``); the PD and assist
@@ -121,8 +121,8 @@ class RepairConfig:
     # The whole Motion's pose smoothed over time before anything else (smooth_pose): a Gaussian
     # of pose_smoothing_s seconds' standard deviation on the local joint rotations and
     # translations (0: off, the default). Balance mode on a whole Motion, not on a live stream.
-    # For a generated walk: the FCRBM samples its hidden units every frame, and its joint angles
-    # jitter from frame to frame in ways a body cannot follow. On the 26 generated walks of
+    # It softens every fast motion of the reference by a couple of frames. On the 26 generated
+    # walks of
     # bench_balance.py --generated (20 s) at 2 frames (0.067 s) the walker's capture point
     # stayed nearer the reference's in 19 of them (median capture-point error 2.5 cm lower per
     # walk; Wilcoxon p = 0.007); they fell 162 times instead of 187 (from start frames 7 and 15:
@@ -131,7 +131,10 @@ class RepairConfig:
     # p = 0.24), 162 falls. Off by default because it costs recorded walks, whose capture needs
     # no smoothing, their push recovery: on the 22 recorded walks of tracking_table.txt from
     # start frames 0, 7 and 15, 59 of 66 runs without a fall against 61 and 100 of 132 pushes
-    # (150 N) survived against 119 (from start 0 alone: 32 of 44 against 41). Smoothing only the
+    # (150 N) survived against 119 (from start 0 alone: 32 of 44 against 41). Why it helps the
+    # generated walks is not settled: they are no jerkier than the recorded ones (RMS second
+    # difference of the joint rotations over a walk: median 2.1 against 2.4 degrees per frame^2;
+    # the smoothing turns their joints by an RMS 1.9 against 2.3 degrees). Smoothing only the
     # reference's derived accelerations instead (1.5 and 3 frames) left the generated walks'
     # falls at 180 and 185, and smoothing the stance anchoring's offsets (physics/anchor.py;
     # 2 and 4 frames) at 192 and 208.

@@ -134,7 +134,9 @@ class RepairConfig:
     # (150 N) survived against 119 (from start 0 alone: 32 of 44 against 41). Why it helps the
     # generated walks is not settled: they are no jerkier than the recorded ones (RMS second
     # difference of the joint rotations over a walk: median 2.1 against 2.4 degrees per frame^2;
-    # the smoothing turns their joints by an RMS 1.9 against 2.3 degrees). Smoothing only the
+    # the smoothing turns their joints by an RMS 1.9 against 2.3 degrees), and neither half of
+    # the body smoothed alone does it (the legs only: the capture-point error lower in 13 of 26,
+    # p = 0.31, 158 falls; the rest only: 10 of 26, 208 falls). Smoothing only the
     # reference's derived accelerations instead (1.5 and 3 frames) left the generated walks'
     # falls at 180 and 185, and smoothing the stance anchoring's offsets (physics/anchor.py;
     # 2 and 4 frames) at 192 and 208.

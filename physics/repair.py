@@ -132,8 +132,8 @@ class RepairConfig:
     # no smoothing, their push recovery: on the 22 recorded walks of tracking_table.txt from
     # start frames 0, 7 and 15, 59 of 66 runs without a fall against 61 and 100 of 132 pushes
     # (150 N) survived against 119 (from start 0 alone: 32 of 44 against 41); over the nine
-    # start frames of balance_settings.txt, 178 of 198 runs without a fall against 183. Why it helps the
-    # generated walks is not settled: they are no jerkier than the recorded ones (RMS second
+    # start frames of balance_settings.txt, 178 of 198 runs without a fall against 183. Why it
+    # helps the generated walks is not settled: they are no jerkier than the recorded ones (RMS second
     # difference of the joint rotations over a walk: median 2.1 against 2.4 degrees per frame^2;
     # the smoothing turns their joints by an RMS 1.9 against 2.3 degrees), and neither half of
     # the body smoothed alone does it (the legs only: the capture-point error lower in 13 of 26,

@@ -121,20 +121,20 @@ class BalanceConfig:
     w_foot: float = 7.022919
     w_foot_stance: float = 1.598387   # orientation of a foot that touches
     swing_contacts_support: bool = False
-    # Where the swing foot lands: the reference's landing point moved by the divergent
-    # component of motion's error (capture-point stepping, see step_offset), at most
-    # step_limit metres; time_to_land_s when the reference does not say when the foot lands.
-    # Measured on the 26 generated walks of bench_balance.py --generated (20 s; 187 falls as
-    # set here): without stepping (step_gain 0) they fell 429 times. In the 0.6 s before a fall the capture-point error is 0.3-0.5 m and the
-    # step asked for reaches step_limit in 50-60% of the solves (elsewhere 0-31%), and on the
-    # recorded walk that falls first (turn-right feminine) the error grows from 0.10 to 0.53 m
-    # over one 0.5 s stance while the swing foot, aimed 0.45 m off, never lands. None of these
-    # changes helped: step_gain 1.0 / 1.6 (179 / 254 falls), step_limit 1.2 (225),
+    # Where the swing foot lands: the reference's landing point moved by the divergent component of
+    # motion's error (capture-point stepping, see step_offset), at most step_limit metres;
+    # time_to_land_s when the reference does not say when the foot lands. Measured on the 26
+    # generated walks of bench_balance.py --generated (20 s; 187 falls as set here): without
+    # stepping (step_gain 0) they fell 429 times. In the 0.6 s before a fall the capture-point error
+    # is 0.3-0.5 m and the step asked for reaches step_limit in 50-60% of the solves (elsewhere
+    # 0-31%), and on the recorded walk that falls first (turn-right feminine) the error grows from
+    # 0.10 to 0.53 m over one 0.5 s stance while the swing foot, aimed 0.45 m off, never lands. None
+    # of these changes helped: step_gain 1.0 / 1.6 (179 / 254 falls), step_limit 1.2 (225),
     # com_horizontal 3 / 10 (183 / 229), w_angmom 1 (233), joint_kp 100 (201),
     # swing_contacts_support (282); a touching swing foot counted as standing while the
-    # capture-point error exceeds 0.15 m (196); the reference's clock run faster or slower with
-    # the error along its direction of travel, its velocities scaled to match (time warping:
-    # 179 at 0.3 s^-1 per m/s of error, 206 at 1).
+    # capture-point error exceeds 0.15 m (196); the reference's clock run faster or slower with the
+    # error along its direction of travel, its velocities scaled to match (time warping: 179 at 0.3
+    # s^-1 per m/s of error, 206 at 1).
     step_gain: float = 1.2
     # step_drift > 0 lands the foot further still, to steer the walker back onto the path; with
     # follow_stance the path follows the walker, and 0 measured better than the 0.221594 tuned

@@ -118,29 +118,27 @@ class RepairConfig:
     # instead of 108, MPJPE (median of nine starts' medians) 12.4 cm instead of 12.7.
     com_shift: bool = True
     com_shift_config: CopShiftConfig = field(default_factory=CopShiftConfig)
-    # The whole Motion's pose smoothed over time before anything else (smooth_pose): a Gaussian
-    # of pose_smoothing_s seconds' standard deviation on the local joint rotations and
-    # translations (0: off, the default). Balance mode on a whole Motion, not on a live stream.
-    # It softens every fast motion of the reference by a couple of frames. On the 26 generated
-    # walks of
-    # bench_balance.py --generated (20 s) at 2 frames (0.067 s) the walker's capture point
-    # stayed nearer the reference's in 19 of them (median capture-point error 2.5 cm lower per
-    # walk; Wilcoxon p = 0.007); they fell 162 times instead of 187 (from start frames 7 and 15:
-    # 187 and 167 against 188 and 199; 60 s each: 568 against 603, 4 of 26 without a fall
-    # against 3); 1.5 frames: 20 of 26 lower (1.3 cm), 183 falls; 3 frames: 15 (1.1 cm,
-    # p = 0.24), 162 falls. Off by default because it costs recorded walks, whose capture needs
-    # no smoothing, their push recovery: on the 22 recorded walks of tracking_table.txt from
-    # start frames 0, 7 and 15, 59 of 66 runs without a fall against 61 and 100 of 132 pushes
-    # (150 N) survived against 119 (from start 0 alone: 32 of 44 against 41); over the nine
-    # start frames of balance_settings.txt, 178 of 198 runs without a fall against 183. Why it
-    # helps the generated walks is not settled: they are no jerkier than the recorded ones (RMS second
-    # difference of the joint rotations over a walk: median 2.1 against 2.4 degrees per frame^2;
-    # the smoothing turns their joints by an RMS 1.9 against 2.3 degrees), and neither half of
-    # the body smoothed alone does it (the legs only: the capture-point error lower in 13 of 26,
-    # p = 0.31, 158 falls; the rest only: 10 of 26, 208 falls). Smoothing only the
-    # reference's derived accelerations instead (1.5 and 3 frames) left the generated walks'
-    # falls at 180 and 185, and smoothing the stance anchoring's offsets (physics/anchor.py;
-    # 2 and 4 frames) at 192 and 208.
+    # The whole Motion's pose smoothed over time before anything else (smooth_pose): a Gaussian of
+    # pose_smoothing_s seconds' standard deviation on the local joint rotations and translations (0:
+    # off, the default). Balance mode on a whole Motion, not on a live stream. It softens every fast
+    # motion of the reference by a couple of frames. On the 26 generated walks of bench_balance.py
+    # --generated (20 s) at 2 frames (0.067 s) the walker's capture point stayed nearer the
+    # reference's in 19 of them (median capture-point error 2.5 cm lower per walk; Wilcoxon p =
+    # 0.007); they fell 162 times instead of 187 (from start frames 7 and 15: 187 and 167 against
+    # 188 and 199; 60 s each: 568 against 603, 4 of 26 without a fall against 3); 1.5 frames: 20 of
+    # 26 lower (1.3 cm), 183 falls; 3 frames: 15 (1.1 cm, p = 0.24), 162 falls. Off by default
+    # because it costs recorded walks, whose capture needs no smoothing, their push recovery: on the
+    # 22 recorded walks of tracking_table.txt from start frames 0, 7 and 15, 59 of 66 runs without a
+    # fall against 61 and 100 of 132 pushes (150 N) survived against 119 (from start 0 alone: 32 of
+    # 44 against 41); over the nine start frames of balance_settings.txt, 178 of 198 runs without a
+    # fall against 183. Why it helps the generated walks is not settled: they are no jerkier than
+    # the recorded ones (RMS second difference of the joint rotations over a walk: median 2.1
+    # against 2.4 degrees per frame^2; the smoothing turns their joints by an RMS 1.9 against 2.3
+    # degrees), and neither half of the body smoothed alone does it (the legs only: the
+    # capture-point error lower in 13 of 26, p = 0.31, 158 falls; the rest only: 10 of 26, 208
+    # falls). Smoothing only the reference's derived accelerations instead (1.5 and 3 frames) left
+    # the generated walks' falls at 180 and 185, and smoothing the stance anchoring's offsets
+    # (physics/anchor.py; 2 and 4 frames) at 192 and 208.
     pose_smoothing_s: float = 0.0
 
     def __post_init__(self):

@@ -11,8 +11,12 @@ mode (no QP time limit, as in ``bench_balance.py --table``) from each start fram
 ``--starts``: the walker's outcome is chaotic, so a single run per take moves by a few walks
 from noise (a start a few frames later, or a rounding-level change, turns one fall into none or
 two), and only differences that hold across the starts mean anything. Printed per
-configuration: runs without a fall out of all, total falls (how many were path drift), and the
-median MPJPE of each start.
+configuration: runs without a fall out of all, total falls (how many were path drift), the
+median MPJPE of each start, and the balance margin: the median over the runs of each run's
+median capture-point error (``BalanceStats.capture_error_cm``), and for each ``--set`` run after
+the defaults, a paired comparison with them run by run (in how many runs lower, the median
+change, the Wilcoxon signed-rank p-value): continuous where falls are counts, so it separates
+settings that the fall totals leave within their noise.
 """
 from __future__ import annotations
 
@@ -80,6 +84,7 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True,
     runs = falls = drift = clean = 0
     pushes = pushes_ok = push_falls = 0
     mpjpe = {s: [] for s in starts}
+    margin = []     # per run, in job order: the median capture-point error, cm
     jobs = [(m, h, s) for m, h in zip(motions, models) for s in starts]
     for motion, humanoid, start in tqdm(jobs, desc=str(setting or "defaults"), leave=False,
                                         disable=not progress):
@@ -92,6 +97,7 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True,
         clean += result.falls == 0
         mpjpe[start].append(metrics.mpjpe_cm(result.physics.world_positions(),
                                              result.placed.world_positions()))
+        margin.append(tracker.controller.stats.capture_error_cm()["median"])
         if push > 0:
             for direction in push_directions(clip).values():
                 t = pushed(humanoid, clip, "balance", push * direction,
@@ -101,7 +107,21 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True,
                 push_falls += t.falls
     return {"runs": runs, "clean": clean, "falls": falls, "drift": drift,
             "mpjpe_median": {s: float(np.median(v)) for s, v in mpjpe.items()},
+            "capture_error_cm": margin,
             "pushes": pushes, "pushes_survived": pushes_ok, "push_falls": push_falls}
+
+
+def paired_margin(runs: list[float], base: list[float]) -> str:
+    """A setting's per-run capture-point errors against the defaults' on the same runs: in how
+    many runs lower, the median change (cm) and the Wilcoxon signed-rank p-value."""
+    from scipy.stats import wilcoxon
+
+    d = np.asarray(runs) - np.asarray(base)
+    if not np.any(d):
+        return "capture point as the defaults' in every run"
+    return (f"capture point nearer the reference's than the defaults' in {int((d < 0).sum())} of "
+            f"{len(d)} runs (median change {np.median(d):+.1f} cm, Wilcoxon p "
+            f"{wilcoxon(d).pvalue:.3f})")
 
 
 def main(argv=None) -> int:
@@ -140,14 +160,21 @@ def main(argv=None) -> int:
                       else load_humanoid(build_humanoid(motion.skeleton, None, motion)))
     print(f"{len(motions)} take(s), start frames {starts}: {len(motions) * len(starts)} runs "
           "per setting, balance mode")
+    base = None
     for setting in settings:
         r = run_setting(motions, models, starts, setting, not args.no_progress, args.push)
         medians = ", ".join(f"{v:.1f}" for v in r["mpjpe_median"].values())
         pushes = (f"; pushes {args.push:g} N survived {r['pushes_survived']}/{r['pushes']} "
                   f"({r['push_falls']} falls)" if r["pushes"] else "")
+        cp = r["capture_error_cm"]
+        margin = f"; capture point off the reference's by a median {np.median(cp):.1f} cm"
+        if setting and base is not None:
+            margin += "; " + paired_margin(cp, base)
+        if not setting:
+            base = cp
         print(f"{str(setting or 'defaults'):48s} {r['clean']:3d}/{r['runs']} runs without a "
               f"fall, {r['falls']} falls ({r['drift']} path drift), MPJPE medians {medians} cm"
-              + pushes, flush=True)
+              + pushes + margin, flush=True)
     return 0
 
 

@@ -86,7 +86,11 @@ class BalanceConfig:
     root_rot_kd: float = 52.531079
     w_root_pos: float = 20.0
     w_root_rot: float = 1.0
-    # Centre of mass and angular momentum.
+    # Centre of mass and angular momentum. The gains of the capture-point control law instead
+    # (Englsberger et al. 2011; kp = omega k, kd = omega + k at omega 3.3 1/s), k = 2 and 3:
+    # the 26 generated walks of bench_balance.py --generated fell 176 and 170 times against 187,
+    # within the fall counts' noise, and the capture point stayed no nearer the reference's
+    # (nearer in 8 and 12 of 26 walks).
     com_kp: float = 5.868155
     com_kd: float = 14.739717
     w_com: float = 10.798297

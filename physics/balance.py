@@ -123,7 +123,15 @@ class BalanceConfig:
     foot_rot_kp: float = 100.0
     foot_kd: float = 28.480072
     w_foot: float = 7.022919
-    w_foot_stance: float = 1.598387   # orientation of a foot that touches
+    # Orientation of a foot that touches. The simulated box feet touch the floor at one or two
+    # corners in 60-93% of the solves even on recorded walks (a single corner in 23-69%), so the
+    # centre of pressure often has a point or a line to move on; in the stance before the first
+    # recorded fall (turn-right feminine) it was one corner throughout while the capture-point
+    # error grew. Holding the stance foot harder to its (flattened) reference orientation
+    # (w_foot_stance 8) did not help: the 26 generated walks fell 195 times against 187, the
+    # capture point nearer in 13 of 26; nor did softer soles (foot and toe solref 0.02 s: 186,
+    # 15 of 26).
+    w_foot_stance: float = 1.598387
     swing_contacts_support: bool = False
     # Where the swing foot lands: the reference's landing point moved by the divergent component of
     # motion's error (capture-point stepping, see step_offset), at most step_limit metres;

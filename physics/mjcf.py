@@ -86,6 +86,14 @@ class HumanoidConfig:
                       assist, 0.02 changes the worst MPJPE only from 4.4 to 4.3 cm, and it made
                       the balance mode (tuned without it) fall on 5 of 7 recorded walks instead of
                       3 of 7, so it is off.
+    sole_timeconst:   contact time constant (MuJoCo solref, s) of the foot and toe boxes; MuJoCo
+                      averages it with the floor's (3 timesteps, 0.01 s) for their contacts. Why
+                      softer than the body's: a rigid box foot stands on one or two of its
+                      corners in most of a stance (in 60-93% of the balance controller's solves
+                      on recorded walks, a single corner in 23-69%), where a sole of shoe and
+                      tissue yields a few millimetres and stands on its face; the centre of
+                      pressure then has the sole to move on. Measured in balance mode (0.01, the
+                      body's, before): see physics/balance.py, BalanceConfig.w_foot_stance.
     """
 
     body_mass: float = 73.0
@@ -101,6 +109,7 @@ class HumanoidConfig:
     density: float = 1000.0
     friction: float = 1.0
     torsional_friction: float = 0.0
+    sole_timeconst: float = 0.03
 
     def validated(self) -> "HumanoidConfig":
         for name in ("body_mass", "timestep", "stiffness_hz", "stance_stiffness_hz",
@@ -114,6 +123,12 @@ class HumanoidConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ModelBuildError(f"HumanoidConfig.{name} must be >= 0, got {v!r}")
+        if not (isinstance(self.sole_timeconst, (int, float))
+                and math.isfinite(self.sole_timeconst)
+                and self.sole_timeconst >= 2 * self.timestep):
+            raise ModelBuildError(f"HumanoidConfig.sole_timeconst must be at least two timesteps "
+                                  f"({2 * self.timestep:g} s; MuJoCo's contacts are unstable "
+                                  f"below), got {self.sole_timeconst!r}")
         if self.sex not in anth.SEXES:
             raise ModelBuildError(f"HumanoidConfig.sex must be one of {anth.SEXES}, "
                                   f"got {self.sex!r}")
@@ -384,7 +399,7 @@ def _xml(layout: HumanoidLayout, parts: dict, ranges: dict | None, gains: dict |
             else:
                 ET.SubElement(body, "geom", name=gname, type="box", pos=_f(g.center),
                               size=_f(g.half), quat=_quat_wxyz_from_yaw(g.yaw),
-                              rgba="0.45 0.35 0.3 1")
+                              solref=f"{_f(cfg.sole_timeconst)} 1", rgba="0.45 0.35 0.3 1")
         for j in sites_of[k]:
             ET.SubElement(body, "site", name=f"site_{sk.names[j]}", pos=_f(P[j] - P[k]))
 

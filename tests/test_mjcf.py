@@ -121,6 +121,20 @@ def test_every_hinge_has_a_servo_with_inertia_scaled_gains(humanoid):
     assert all(m.actuator_gainprm[len(hinges):, 0] == 0)
 
 
+def test_soles_are_softer_than_the_body_and_the_floor(humanoid, walk):
+    m = humanoid.model
+    for name in ("geom_Foot_L", "geom_Toes_L", "geom_Foot_R", "geom_Toes_R"):
+        assert m.geom_solref[m.geom(name).id][0] == pytest.approx(HumanoidConfig().sole_timeconst)
+    assert m.geom_solref[m.geom("floor").id][0] == pytest.approx(3 * HumanoidConfig().timestep)
+    assert m.geom_solref[m.geom("geom_Hips").id][0] == pytest.approx(3 * HumanoidConfig().timestep)
+    hard = load_humanoid(build_humanoid(walk.skeleton, HumanoidConfig(sole_timeconst=0.01),
+                                        reference=walk)).model
+    assert hard.geom_solref[hard.geom("geom_Foot_L").id][0] == pytest.approx(0.01)
+    # Below two timesteps MuJoCo's contact goes unstable: refused.
+    with pytest.raises(ModelBuildError, match="sole_timeconst"):
+        build_humanoid(walk.skeleton, HumanoidConfig(sole_timeconst=0.005), reference=walk)
+
+
 def test_torsional_friction_is_off_by_default_and_an_option(humanoid, walk):
     m = humanoid.model
     sole = m.geom("geom_Foot_L").id

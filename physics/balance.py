@@ -123,14 +123,22 @@ class BalanceConfig:
     foot_rot_kp: float = 100.0
     foot_kd: float = 28.480072
     w_foot: float = 7.022919
-    # Orientation of a foot that touches. The simulated box feet touch the floor at one or two
-    # corners in 60-93% of the solves even on recorded walks (a single corner in 23-69%), so the
-    # centre of pressure often has a point or a line to move on; in the stance before the first
-    # recorded fall (turn-right feminine) it was one corner throughout while the capture-point
-    # error grew. Holding the stance foot harder to its (flattened) reference orientation
-    # (w_foot_stance 8) did not help: the 26 generated walks fell 195 times against 187, the
-    # capture point nearer in 13 of 26; nor did softer soles (foot and toe solref 0.02 s: 186,
-    # 15 of 26).
+    # Orientation of a foot that touches. With the body's contact stiffness on the soles
+    # (solref 0.01 s) the simulated box feet touched the floor at one or two corners in 60-93%
+    # of the solves even on recorded walks (a single corner in 23-69%), so the centre of
+    # pressure had a point or a line to move on; in the stance before the first recorded fall
+    # (turn-right feminine) it was one corner throughout while the capture-point error grew.
+    # Holding the stance foot harder to its (flattened) reference orientation (w_foot_stance 8)
+    # did not help: the 26 generated walks fell 195 times against 187, the capture point nearer
+    # in 13 of 26. Softer soles did (HumanoidConfig.sole_timeconst, physics/mjcf.py): at 0.03 s
+    # the recorded walk_normal stands on one corner in 8% of its solves instead of 36% and on
+    # four or more in 43% instead of 17% (0.04 s), and the 22 recorded walks of
+    # tracking_table.txt from start frames 0, 7 and 15 ran 64 of 66 times without a fall
+    # against 61, 126 of 132 pushes survived against 119, the capture point nearer in 17 of 22
+    # walks (p = 0.003); the generated walks: 188 falls, 8 of 26 without one (5 before), the
+    # capture point nearer in 18 of 26 (p = 0.12). 0.02 s: generated 186 falls; 0.04 s:
+    # recorded 21 of 22 from start 0 (22 at 0.03), generated 182 falls, p = 0.006, the deepest
+    # sole 1.0 cm into the floor.
     w_foot_stance: float = 1.598387
     swing_contacts_support: bool = False
     # Where the swing foot lands: the reference's landing point moved by the divergent component of
@@ -248,7 +256,7 @@ class BalanceStats:
     def capture_error_cm(self) -> dict | None:
         """Median, 95th percentile and maximum of the capture-point errors, cm (None before a
         solve). Over 26 generated walks the median ranks with the walks' falls at Spearman 0.84
-        and the 95th percentile at 0.93 (benchmarks/results/generated_balance.txt), where the
+        and the 95th percentile at 0.93-0.94 (benchmarks/results/generated_balance.txt), where the
         falls are one noisy count per walk: a continuous measure of how near the walker came to
         falling."""
         if not self.capture_errors:

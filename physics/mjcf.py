@@ -87,13 +87,14 @@ class HumanoidConfig:
                       the balance mode (tuned without it) fall on 5 of 7 recorded walks instead of
                       3 of 7, so it is off.
     sole_timeconst:   contact time constant (MuJoCo solref, s) of the foot and toe boxes; MuJoCo
-                      averages it with the floor's (3 timesteps, 0.01 s) for their contacts. Why
+                      averages it with the floor's (3 timesteps, 0.01 s), so their contacts get
+                      0.02 s at the default. Why
                       softer than the body's: a rigid box foot stands on one or two of its
                       corners in most of a stance (in 60-93% of the balance controller's solves
                       on recorded walks, a single corner in 23-69%), where a sole of shoe and
                       tissue yields a few millimetres and stands on its face; the centre of
-                      pressure then has the sole to move on. Measured in balance mode (0.01, the
-                      body's, before): see physics/balance.py, BalanceConfig.w_foot_stance.
+                      pressure then has the sole to move on. Measured against 0.01 s, the
+                      body's: physics/balance.py, the note on BalanceConfig.w_foot_stance.
     """
 
     body_mass: float = 73.0

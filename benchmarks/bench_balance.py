@@ -230,8 +230,9 @@ def balance_margin(tracker) -> dict:
     if cp is None:
         return {"cp_median_cm": float("nan"), "cp_p95_cm": float("nan"),
                 "at_limit": float("nan")}
+    at_limit = stats.steps_at_limit_fraction
     return {"cp_median_cm": cp["median"], "cp_p95_cm": cp["p95"],
-            "at_limit": stats.steps_at_limit / stats.steps if stats.steps else float("nan")}
+            "at_limit": float("nan") if at_limit is None else at_limit}
 
 
 def margin_ranking(rows: list[dict]) -> str:

@@ -265,12 +265,17 @@ class BalanceStats:
         return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
                 "max": float(e.max())}
 
+    @property
+    def steps_at_limit_fraction(self) -> float | None:
+        """The share of swing-foot solves whose capture-point step reached the limit (None
+        before any)."""
+        return self.steps_at_limit / self.steps if self.steps else None
+
     def to_dict(self) -> dict:
         return {"solves": self.solves, "failures": self.failures, "timeouts": self.timeouts,
                 "mean_solve_ms": self.mean_solve_ms, "max_solve_ms": 1e3 * self.max_solve_time_s,
                 "last_error": self.last_error, "capture_error_cm": self.capture_error_cm(),
-                "steps_at_limit_fraction": (self.steps_at_limit / self.steps if self.steps
-                                            else None)}
+                "steps_at_limit_fraction": self.steps_at_limit_fraction}
 
 
 # --------------------------------------------------------------------------------------------

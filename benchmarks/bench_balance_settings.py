@@ -78,15 +78,18 @@ def tracker_config(setting: dict):
 
 
 def run_setting(motions, models, starts, setting: dict, progress: bool = True,
-                push: float = 0.0) -> dict:
+                push: float = 0.0, names: list[str] | None = None) -> dict:
     """Every take from every start, and with ``push`` > 0 the same pushed from the side and from
-    behind (``push`` N for 0.2 s at 1 s, as ``bench_balance.py --table`` pushes)."""
+    behind (``push`` N for 0.2 s at 1 s, as ``bench_balance.py --table`` pushes). ``names``: the
+    takes' names, for the ``fallen`` list (take, start, the falls' times and reasons)."""
     runs = falls = drift = clean = 0
     pushes = pushes_ok = push_falls = 0
     mpjpe = {s: [] for s in starts}
     margin = []     # per run, in job order: the median capture-point error, cm
-    jobs = [(m, h, s) for m, h in zip(motions, models) for s in starts]
-    for motion, humanoid, start in tqdm(jobs, desc=str(setting or "defaults"), leave=False,
+    fallen = []
+    names = names or [f"take {i}" for i in range(len(motions))]
+    jobs = [(n, m, h, s) for n, m, h in zip(names, motions, models) for s in starts]
+    for name, motion, humanoid, start in tqdm(jobs, desc=str(setting or "defaults"), leave=False,
                                         disable=not progress):
         clip = motion.slice(start, motion.num_frames) if start else motion
         tracker = Tracker(humanoid, clip, tracker_config(setting))
@@ -95,6 +98,9 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True,
         falls += result.falls
         drift += result.fall_reasons.count("path drift")
         clean += result.falls == 0
+        if result.falls:
+            fallen.append({"take": name, "start": start, "frames": clip.num_frames,
+                           "times": list(result.fall_times), "reasons": list(result.fall_reasons)})
         mpjpe[start].append(metrics.mpjpe_cm(result.physics.world_positions(),
                                              result.placed.world_positions()))
         margin.append(tracker.controller.stats.capture_error_cm()["median"])
@@ -107,7 +113,7 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True,
                 push_falls += t.falls
     return {"runs": runs, "clean": clean, "falls": falls, "drift": drift,
             "mpjpe_median": {s: float(np.median(v)) for s, v in mpjpe.items()},
-            "capture_error_cm": margin,
+            "capture_error_cm": margin, "fallen": fallen,
             "pushes": pushes, "pushes_survived": pushes_ok, "push_falls": push_falls}
 
 
@@ -136,6 +142,8 @@ def main(argv=None) -> int:
                          "for 0.2 s at 1 s (0: no pushes)")
     ap.add_argument("--skip-defaults", action="store_true",
                     help="run only the --set configurations (to split a comparison over processes)")
+    ap.add_argument("--list-falls", action="store_true",
+                    help="name every run that fell: take, start frame, the falls' times and reasons")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -162,7 +170,8 @@ def main(argv=None) -> int:
           "per setting, balance mode")
     base = None
     for setting in settings:
-        r = run_setting(motions, models, starts, setting, not args.no_progress, args.push)
+        r = run_setting(motions, models, starts, setting, not args.no_progress, args.push,
+                        names=[path.name.split(".")[0] for path in args.takes])
         medians = ", ".join(f"{v:.1f}" for v in r["mpjpe_median"].values())
         pushes = (f"; pushes {args.push:g} N survived {r['pushes_survived']}/{r['pushes']} "
                   f"({r['push_falls']} falls)" if r["pushes"] else "")
@@ -175,6 +184,11 @@ def main(argv=None) -> int:
         print(f"{str(setting or 'defaults'):48s} {r['clean']:3d}/{r['runs']} runs without a "
               f"fall, {r['falls']} falls ({r['drift']} path drift), MPJPE medians {medians} cm"
               + pushes + margin, flush=True)
+        if args.list_falls:
+            for f in r["fallen"]:
+                falls = ", ".join(f"{t:.1f} s ({why})" for t, why in zip(f["times"], f["reasons"]))
+                print(f"    fell: {f['take']} from frame {f['start']} ({f['frames'] / 30:.1f} s): "
+                      + falls, flush=True)
     return 0
 
 

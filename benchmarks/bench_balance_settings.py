@@ -1,7 +1,7 @@
 """Balance-mode settings compared on recorded takes, each tracked from several start frames.
 
     python benchmarks/bench_balance_settings.py TAKE.bvh.gz ... [--starts 0,7,15] [--push 150]
-        [--set com_horizontal=1,step_limit=0.3] [--set ...] [--skip-defaults]
+        [--set com_horizontal=1,step_limit=0.3] [--set ...] [--skip-defaults] [--list-falls]
 
 Each ``--set`` is one configuration: ``BalanceConfig`` or ``RepairConfig`` fields overridden
 (comma-separated ``name=value``; a switch such as ``plant_feet`` takes 0 or 1), or the
@@ -16,7 +16,8 @@ median MPJPE of each start, and the balance margin: the median over the runs of 
 median capture-point error (``BalanceStats.capture_error_cm``), and for each ``--set`` run after
 the defaults, a paired comparison with them run by run (in how many runs lower, the median
 change, the Wilcoxon signed-rank p-value): continuous where falls are counts, so it separates
-settings that the fall totals leave within their noise.
+settings that the fall totals leave within their noise. ``--list-falls`` names every run that
+fell: the take, its start frame, and each fall's time and reason.
 """
 from __future__ import annotations
 

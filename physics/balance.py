@@ -139,6 +139,10 @@ class BalanceConfig:
     # capture point nearer in 18 of 26 (p = 0.12). 0.02 s: generated 186 falls; 0.04 s:
     # recorded 21 of 22 from start 0 (22 at 0.03), generated 182 falls, p = 0.006, the deepest
     # sole 1.0 cm into the floor.
+    # Its yaw left free (only the tilt rows; a standing foot cannot turn about the vertical
+    # without slipping, and the first traced recorded fall began with a reference foot pivoting
+    # at 1.7 m/s of sole speed): 610 of the 617 walking takes without a fall against 609, 7 falls
+    # against 8, other takes falling (all_walks_balance.txt's harness). Not kept.
     w_foot_stance: float = 1.598387
     swing_contacts_support: bool = False
     # Where the swing foot lands: the reference's landing point moved by the divergent component of
@@ -164,6 +168,12 @@ class BalanceConfig:
     # 219 falls against 220. With foot_kp 150: 183 of 198 against 135, 18 falls against 74,
     # pushes 119 of 132 against 84 (balance_settings.txt).
     step_drift: float = 0.0
+    # Over every walking take of the corpus (617, tracked whole from frame 0; all_walks_balance.txt)
+    # 8 fall; in the first one traced (walk-turn-right masculine_006) the swing foot, aimed up to
+    # 0.6 m off, hovered 2-9 cm above the floor with the leg straight until the fall. Shortening
+    # each capture-point step to the leg's reach from where the hip will be at touchdown (hip to
+    # ankle, knee straight) fixed 6 of the 8 and broke 6 others: 609 of 617 either way (8 falls).
+    # From the current hip instead of the one at touchdown, 285 of the first 302 (298 as set).
     step_limit: float = 0.8
     time_to_land_s: float = 0.25
     # Regularisers.

@@ -9,7 +9,9 @@
    no planting or centre-of-mass repair, a reference rebuilt each frame, and ``--lookahead``
    frames taken ahead of the figure, none by default).
 2. Inside balance mode: the QP solve time per control step (mean, 95th percentile, max), solves
-   per simulated second, and the share of the run they take.
+   per simulated second, and the share of the run they take; and the time budget per simulated
+   second (``time_budget``): the whole-take repair, the condensed QP itself, building its rows,
+   and the rest (physics, the servo, the reference), against the 100 ms that 10x allows.
 3. The condensed QP on one recorded controller state, solver against solver (casadi plugins):
    microseconds per solve, best of 3.
 
@@ -158,6 +160,21 @@ def run_mode(model, motion, mode: str, repeats: int, rate: dict | None = None,
         if best is None or result.realtime_factor > best[0].realtime_factor:
             best = (result, tracker)
     return best
+
+
+def time_budget(result, tracker) -> str:
+    """Where a balance run's wall time went, per simulated second: the repair of the whole
+    reference, the condensed QP (physics.qp: KKT solve, reduction, solver), building the QP's
+    rows (the control steps' time less the QP's), and the rest (physics steps, the servo that
+    holds each plan, the reference and fall checks); against the 1000 / AIM ms that AIM x
+    real time allows."""
+    st = tracker.controller.stats
+    per_s = 1e3 / max(result.duration_s, 1e-9)
+    parts = {"repair": tracker.repair_s, "QP": st.qp_time_s,
+             "rows": st.solve_time_s - st.qp_time_s,
+             "rest": result.wall_s - tracker.repair_s - st.solve_time_s}
+    return (f"per simulated second {per_s * result.wall_s:.0f} ms ({1e3 / AIM:.0f} ms for "
+            f"{AIM:g}x): " + ", ".join(f"{k} {per_s * v:.0f}" for k, v in parts.items()))
 
 
 def solver_table(tracker, repeats: int = 200) -> list[tuple[str, float, str]]:
@@ -568,6 +585,7 @@ def main(argv=None) -> int:
               f"max {1e3 * times.max():.2f} ms, "
               f"{100 * times.sum() / max(result.wall_s, 1e-9):.0f}% of the run; "
               f"{st.failures} failures")
+        print(time_budget(result, tracker))
 
     print("\ncondensed QP of one state, by solver (best of 3):")
     rows = solver_table(tracker)

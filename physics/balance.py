@@ -247,7 +247,10 @@ class BalanceStats:
     solves: int = 0
     failures: int = 0
     timeouts: int = 0
+    # Seconds in the control steps, and of them in the condensed QP (its KKT solve, reduction
+    # and solver call, physics.qp): the rest built the program's rows.
     solve_time_s: float = 0.0
+    qp_time_s: float = 0.0
     max_solve_time_s: float = 0.0
     last_error: str = ""
     contacts: list[int] = field(default_factory=list)
@@ -284,6 +287,7 @@ class BalanceStats:
     def to_dict(self) -> dict:
         return {"solves": self.solves, "failures": self.failures, "timeouts": self.timeouts,
                 "mean_solve_ms": self.mean_solve_ms, "max_solve_ms": 1e3 * self.max_solve_time_s,
+                "mean_qp_ms": 1e3 * self.qp_time_s / max(self.solves, 1),
                 "last_error": self.last_error, "capture_error_cm": self.capture_error_cm(),
                 "steps_at_limit_fraction": self.steps_at_limit_fraction}
 
@@ -713,6 +717,7 @@ class BalanceController:
         self.solve_times.append(seconds)
         st.solves += 1
         st.solve_time_s += seconds
+        st.qp_time_s += res.seconds
         st.max_solve_time_s = max(st.max_solve_time_s, seconds)
         if not res.ok:
             st.failures += 1
@@ -891,7 +896,7 @@ class BalanceTracking:
         if self._reference is None and self._stream is None:
             t0 = time.perf_counter()
             self._build_reference()
-            self.tracker.wall_s += time.perf_counter() - t0     # the repair counts as tracking
+            self.tracker.add_repair_time(time.perf_counter() - t0)
         if self._reference is None and self._stream._ref is None:
             return qpos.copy(), qvel
         # A stream's newest frame, like a whole take's, is lifted where its planted feet dip

@@ -540,6 +540,7 @@ class Tracker:
         self.frame = 0
         self.time = 0.0
         self.wall_s = 0.0
+        self.repair_s = 0.0     # of wall_s, the repairs of a whole reference
         self.assist_forces: list[float] = []
         self.assist_torques: list[float] = []
         self.swing_lifts: list[float] = []
@@ -561,7 +562,7 @@ class Tracker:
             mo = self.reference.motion
             t0 = time.perf_counter()
             self.tracked_pose = self._smoothed(mo.rotations, mo.translations)
-            self.wall_s += time.perf_counter() - t0     # a repair counts as tracking
+            self.add_repair_time(time.perf_counter() - t0)
             self._targets = motion_to_qpos(self.layout, *self.tracked_pose, unwrap=False)
         first = self._next_pose()
         self.first_pose = first
@@ -584,7 +585,7 @@ class Tracker:
                 t0 = time.perf_counter()
                 self._targets, self._anchor_offsets = self._anchor.anchor_all(self._targets,
                                                                               self.config.fps)
-                self.wall_s += time.perf_counter() - t0     # a repair counts as tracking
+                self.add_repair_time(time.perf_counter() - t0)
                 q0 = self._targets[0].copy()
             else:
                 q0 = self._anchor(q0, self.config.fps)
@@ -824,6 +825,12 @@ class Tracker:
         q = self._anchor(q, self.config.fps)
         self._anchor_offsets.append(self._anchor.offset.copy())
         return q
+
+    def add_repair_time(self, seconds: float) -> None:
+        """Count ``seconds`` of repairing a whole reference (smoothing, anchoring, a controller's
+        repaired reference) as tracking time: in :attr:`wall_s` and :attr:`repair_s`."""
+        self.wall_s += seconds
+        self.repair_s += seconds
 
     @property
     def follow_offsets(self) -> np.ndarray:

@@ -796,6 +796,19 @@ def test_balance_starts_and_resets_on_the_repaired_reference(humanoid_xml):
     np.testing.assert_allclose(pd.data.qpos, pd._q_ref)
 
 
+def test_the_time_budget_counts_the_repair_and_the_qp_inside_the_tracking_time(humanoid_xml):
+    walk = make_walk(seconds=0.5)
+    tracker = Tracker(humanoid_xml, walk, TrackerConfig(mode="balance"))
+    assert 0 < tracker.repair_s == tracker.wall_s      # nothing tracked yet but the repair
+    result = tracker.run()
+    st = tracker.controller.stats
+    assert st.solves > 0
+    assert 0 < st.qp_time_s < st.solve_time_s < result.wall_s - tracker.repair_s
+    assert st.to_dict()["mean_qp_ms"] == pytest.approx(1e3 * st.qp_time_s / st.solves)
+    pd = Tracker(humanoid_xml, walk, TrackerConfig(mode="pd"))
+    assert pd.repair_s < 0.1 * tracker.repair_s         # the joint-space modes repair nothing
+
+
 def test_hinge_errors_are_taken_the_short_way_round(humanoid_xml):
     from physics.balance import wrap_angle
 

@@ -144,7 +144,8 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-defaults", action="store_true",
                     help="run only the --set configurations (to split a comparison over processes)")
     ap.add_argument("--list-falls", action="store_true",
-                    help="name every run that fell: take, start frame, the falls' times and reasons")
+                    help="name every run that fell: take, start frame, the falls' times and "
+                         "reasons")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:

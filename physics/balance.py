@@ -91,6 +91,10 @@ class BalanceConfig:
     # the 26 generated walks of bench_balance.py --generated fell 176 and 170 times against 187,
     # within the fall counts' noise, and the capture point stayed no nearer the reference's
     # (nearer in 8 and 12 of 26 walks).
+    # Also measured on those 26 walks (188 falls, 8 without one, as set): no centre-of-mass
+    # position gain (com_kp 0) 189 falls; the root's position gain 5 instead of 27, 191; the
+    # vertical centre-of-mass row weighted 2 and 4 times as much (w_com and com_horizontal
+    # traded), 175 and 171, the capture point no nearer (in 14 and 12 of 26 walks).
     com_kp: float = 5.868155
     com_kd: float = 14.739717
     w_com: float = 10.798297

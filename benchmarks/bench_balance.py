@@ -67,6 +67,7 @@ import argparse
 import math
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -83,9 +84,17 @@ MODES = ("pd", "assist", "balance")
 AIM = 10.0
 
 
-FOOT_LOCK = False    # --foot-lock: the balance mode's reference repair holds planted feet
-LOOKAHEAD = 0        # --lookahead: frames a live stream runs ahead (BalanceConfig.stream_lookahead)
-POSE_SMOOTHING = 0.0  # --pose-smoothing: seconds (RepairConfig.pose_smoothing_s)
+@dataclass(frozen=True)
+class Variant:
+    """The balance mode as this run sets it beyond the defaults (the command-line switches)."""
+
+    foot_lock: bool = False       # --foot-lock: the reference repair holds planted feet
+    lookahead: int = 0            # --lookahead: frames a live stream runs ahead
+    pose_smoothing: float = 0.0   # --pose-smoothing: seconds (RepairConfig.pose_smoothing_s)
+
+    def describe(self) -> str:
+        return (f"{', foot lock' if self.foot_lock else ''}"
+                f"{f', pose smoothing {self.pose_smoothing:g} s' if self.pose_smoothing else ''}")
 
 
 def parse_rate(text: str) -> dict:
@@ -99,17 +108,20 @@ def parse_rate(text: str) -> dict:
     return out
 
 
-def mode_config(mode: str, rate: dict | None = None, offline: bool = False) -> TrackerConfig:
+def mode_config(mode: str, rate: dict | None = None, offline: bool = False,
+                variant: Variant = Variant()) -> TrackerConfig:
     """The tracker's config for ``mode``; ``rate`` BalanceConfig keywords (None: defaults).
     ``offline``: no QP time limit, so that survival does not depend on the machine's load (the
-    limit's PD fallback is a real-time safeguard; the tables run offline, as the report does)."""
+    limit's PD fallback is a real-time safeguard; the tables run offline, as the report does).
+    ``variant``: the balance mode's switches of this run."""
     cfg = TrackerConfig(mode=mode)
-    if mode == "balance" and (rate or offline or LOOKAHEAD):
+    if mode == "balance" and (rate or offline or variant.lookahead):
         cfg.balance = BalanceConfig(**(rate or {}), **({"solve_timeout_s": math.inf}
                                                         if offline else {}),
-                                    stream_lookahead=LOOKAHEAD)
-    if mode == "balance" and (FOOT_LOCK or POSE_SMOOTHING):
-        cfg.repair = RepairConfig(foot_lock=FOOT_LOCK, pose_smoothing_s=POSE_SMOOTHING)
+                                    stream_lookahead=variant.lookahead)
+    if mode == "balance" and (variant.foot_lock or variant.pose_smoothing):
+        cfg.repair = RepairConfig(foot_lock=variant.foot_lock,
+                                  pose_smoothing_s=variant.pose_smoothing)
     return cfg
 
 
@@ -149,11 +161,11 @@ def tracker_for(model, motion, mode: str, config: TrackerConfig):
 
 
 def run_mode(model, motion, mode: str, repeats: int, rate: dict | None = None,
-             stream: bool = False):
+             stream: bool = False, variant: Variant = Variant()):
     best = None
     for _ in range(repeats):
         tracker, frames = tracker_for(model, motion, "live" if stream else mode,
-                                      mode_config(mode, rate))
+                                      mode_config(mode, rate, variant=variant))
         cpu = time.thread_time()
         result = tracker.run(max_frames=frames)
         tracker.cpu_s = time.thread_time() - cpu   # this thread's CPU time: robust to load
@@ -293,12 +305,14 @@ def push_directions(motion) -> dict[str, np.ndarray]:
 
 
 def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: float = 0.2,
-           rate: dict | None = None, config: TrackerConfig | None = None):
+           rate: dict | None = None, config: TrackerConfig | None = None,
+           variant: Variant = Variant()):
     """Track ``motion`` with ``force`` (N, MuJoCo frame) on the root for ``length_s`` from
     ``start_s``; the tracker afterwards. ``config``: the TrackerConfig (default
-    ``mode_config(mode, rate, offline=True)``). Mode "live": balance, fed as a stream."""
+    ``mode_config(mode, rate, offline=True, variant=variant)``). Mode "live": balance, fed as a
+    stream."""
     tracker, _ = tracker_for(model, motion, mode, config or mode_config(
-        "balance" if mode == "live" else mode, rate, offline=True))
+        "balance" if mode == "live" else mode, rate, offline=True, variant=variant))
     a, b = int(round(start_s * 30)), int(round((start_s + length_s) * 30))
     for i in range(motion.num_frames - 1):
         tracker.data.xfrc_applied[tracker.root_body, :3] = force if a <= i < b else 0.0
@@ -307,7 +321,7 @@ def pushed(model, motion, mode: str, force, start_s: float = 1.0, length_s: floa
 
 
 def run_table(takes: list[Path], push: float, rate: dict | None = None,
-              live: bool = False) -> None:
+              live: bool = False, variant: Variant = Variant()) -> None:
     """The per-take comparison; ``live`` adds the balance mode fed each take frame by frame as
     a stream (mode "live")."""
     modes = MODES + (("live",) if live else ())
@@ -326,7 +340,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
         model = str(model) if isinstance(model, Path) else model
         for mode in modes:
             tracker, frames = tracker_for(model, motion, mode, mode_config(
-                "balance" if mode == "live" else mode, rate, offline=True))
+                "balance" if mode == "live" else mode, rate, offline=True, variant=variant))
             r = table_row(tracker.run(max_frames=frames), tracker)
             rows[mode].append(r)
             print(f"{path.name[:44]:44s} {mode:8s} {r['survival_s']:5.1f}/{r['duration_s']:<3.0f}"
@@ -342,7 +356,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
             for mode in modes:
                 out = []
                 for name, d in directions.items():
-                    tr = pushed(model, motion, mode, push * d, rate=rate)
+                    tr = pushed(model, motion, mode, push * d, rate=rate, variant=variant)
                     pushes[mode].append(tr.falls == 0)
                     first = tr.fall_times[0] if tr.fall_times else None
                     out.append(f"{name}: {tr.falls} falls"
@@ -441,7 +455,8 @@ class _Scripted:
 
 
 def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "balance",
-                  checkpoint: Path | None = None, bound_gains: bool = True) -> None:
+                  checkpoint: Path | None = None, bound_gains: bool = True,
+                  variant: Variant = Variant()) -> None:
     """``mode`` on a checkpoint's walks (see the module docstring)."""
     from walknet.bvh import Motion
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
@@ -454,8 +469,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
     print(f"generated walks of {checkpoint or 'the shipped checkpoint'}, {seconds:g} s each, "
           f"{mode} mode"
           f" ({'live stream' if stream else 'whole walk as reference'}"
-          f"{', foot lock' if FOOT_LOCK else ''}"
-          f"{f', pose smoothing {POSE_SMOOTHING:g} s' if POSE_SMOOTHING else ''})")
+          f"{variant.describe()})")
     print(f"{'descriptor':26s} {'survival':>9s} {'falls':>5s} {'drift':>5s} {'MPJPE':>7s} "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
@@ -468,11 +482,13 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
         reseeds = gen.reseeds
         if stream:
             reference = _Scripted(gen, descs)
-            tracker = Tracker(model, reference, mode_config(mode, rate, offline=True))
+            tracker = Tracker(model, reference, mode_config(mode, rate, offline=True,
+                                                            variant=variant))
             result = tracker.run(max_frames=len(descs) - 2)
         else:
             motion = Motion.from_poses([gen.step(d) for d in descs], gen.fps, name)
-            tracker = Tracker(model, motion, mode_config(mode, rate, offline=True))
+            tracker = Tracker(model, motion, mode_config(mode, rate, offline=True,
+                                                         variant=variant))
             result = tracker.run()
         r = table_row(result, tracker)
         totals.append(r)
@@ -534,14 +550,11 @@ def main(argv=None) -> int:
     ap.add_argument("--unbounded-gains", action="store_true",
                     help="with --generated: GeneratorConfig(bound_gains=False)")
     args = ap.parse_args(argv)
-    global FOOT_LOCK, LOOKAHEAD, POSE_SMOOTHING
-    FOOT_LOCK = args.foot_lock
     if not (math.isfinite(args.pose_smoothing) and args.pose_smoothing >= 0):
         ap.error(f"--pose-smoothing must be 0 or more seconds, got {args.pose_smoothing}")
-    POSE_SMOOTHING = args.pose_smoothing
     if not 0 <= args.lookahead <= 30:
         ap.error(f"--lookahead must be 0 to 30 frames, got {args.lookahead}")
-    LOOKAHEAD = args.lookahead
+    variant = Variant(args.foot_lock, args.lookahead, args.pose_smoothing)
     logging.basicConfig(level=logging.WARNING)
     limit_blas_threads(1)
     try:
@@ -550,10 +563,10 @@ def main(argv=None) -> int:
         ap.error(f"--hz takes comma-separated HZ or HZ/KP/KD, got {args.hz!r}")
     if args.generated:
         run_generated(args.seconds, args.stream, rates[0], args.mode, args.checkpoint,
-                      not args.unbounded_gains)
+                      not args.unbounded_gains, variant)
         return 0
     if args.table:
-        run_table(args.table, args.push, rates[0], args.live)
+        run_table(args.table, args.push, rates[0], args.live, variant)
         return 0
 
     label, motion, model = take_and_model(args.take, args.seconds)
@@ -563,7 +576,7 @@ def main(argv=None) -> int:
     runs += [("balance", i) for i in range(len(rates))] + [("stream", 0)]
     results = {run: run_mode(model, motion, "balance" if run[0] == "stream" else run[0],
                              args.repeats, None if run[1] is None else rates[run[1]],
-                             stream=run[0] == "stream") for run in runs}
+                             stream=run[0] == "stream", variant=variant) for run in runs}
     pd_rtf = results[("pd", None)][0].realtime_factor
     for (mode, _), (r, tr) in results.items():
         c = tr.controller.controller.config if mode in ("balance", "stream") else None

@@ -383,7 +383,7 @@ def run_job(job: Job) -> dict:
     stats = getattr(tracker.controller, "stats", None)
     if stats is not None:  # the balance controller's QP solves
         s = stats.to_dict()
-        timing.update(mean_solve_ms=s.pop("mean_solve_ms"), max_solve_ms=s.pop("max_solve_ms"))
+        timing.update({k: s.pop(k) for k in ("mean_solve_ms", "max_solve_ms", "mean_qp_ms")})
         doc["solver"] = s
     doc.update(kind=job.kind, name=job.name, seed=job.seed, timing=timing)
     if reseeds is not None:

@@ -82,6 +82,11 @@ class BalanceConfig:
     # Root (free joint) tracking: position in the world, orientation.
     root_pos_kp: float = 27.043992
     root_pos_kd: float = 11.254636
+    # The root's height on stiffer gains of its own (kp 100, kd 20, December 22): the 26
+    # generated walks fell 160 times in 20 s (188 as set) and 565 in 60 s (604), the 617
+    # recorded walking takes 5 times (8), but the 22 recorded walks from nine start frames 5
+    # (3), pushes 124 of 132 survived (126) and the capture point was further off (a median 5.9
+    # against 3.9 cm on half of them): not kept.
     root_rot_kp: float = 655.729219
     root_rot_kd: float = 52.531079
     w_root_pos: float = 20.0

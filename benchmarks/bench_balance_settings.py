@@ -137,7 +137,8 @@ def main(argv=None) -> int:
     ap.add_argument("--starts", default="0,7,15",
                     help="start frames (at 30 fps) each take is tracked from, comma-separated")
     ap.add_argument("--set", dest="settings", action="append", default=[],
-                    help="BalanceConfig / RepairConfig overrides, NAME=VALUE[,NAME=VALUE...]; repeatable")
+                    help="BalanceConfig / RepairConfig overrides, NAME=VALUE[,NAME=VALUE...]; "
+                         "repeatable")
     ap.add_argument("--push", type=float, default=0.0,
                     help="also push every run from the side and from behind with this many N "
                          "for 0.2 s at 1 s (0: no pushes)")

@@ -78,8 +78,8 @@ class GeneratorConfig:
                    default: on the earlier shipped model (68 features) it cut a neutral walk's
                    kinematic foot sliding from 23 to 6 cm/s, but the root then inherits the legs'
                    frame-to-frame jitter (planar acceleration 11.4 m/s^2 RMS against 2.7 without
-                   and 3.3 in recorded walks), and a physics tracker following it needs 1.6 times the
-                   assist (1.18 against 0.72 m g). Off: the root path is the integral of the
+                   and 3.3 in recorded walks), and a physics tracker following it needs 1.6 times
+                   the assist (1.18 against 0.72 m g). Off: the root path is the integral of the
                    model's predicted velocities. In the balance mode the 26 generated walks of
                    bench_balance.py --generated, generated with it, fell 186 times (7 without a
                    fall) against 188 (8): the tracker's own stance anchoring already holds the

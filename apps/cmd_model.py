@@ -208,6 +208,11 @@ def add_sampling_options(parser) -> None:
                         help="let the model's factor gains follow the descriptor linearly beyond "
                              "the range the training descriptors gave them (GeneratorConfig("
                              "bound_gains=False); by default each stops at its trained extreme)")
+    parser.add_argument("--extrapolate-coupling", action="store_true",
+                        help="beyond the labels' valence and arousal (1-3), let the visible-hidden "
+                             "gains and static biases follow the descriptor too "
+                             "(GeneratorConfig(hold_coupling=False); by default they stay at the "
+                             "labels' range and only the past's gains extrapolate)")
 
 
 def generator_config(args):
@@ -217,7 +222,8 @@ def generator_config(args):
     if args.n_gibbs is not None and args.n_gibbs < 0:
         raise UserError(f"--n-gibbs must be >= 0, got {args.n_gibbs}")
     kw = {} if args.n_gibbs is None else {"n_gibbs": args.n_gibbs}
-    return GeneratorConfig(foot_lock=args.foot_lock, bound_gains=not args.unbounded_gains, **kw)
+    return GeneratorConfig(foot_lock=args.foot_lock, bound_gains=not args.unbounded_gains,
+                           hold_coupling=not args.extrapolate_coupling, **kw)
 
 
 def requested_descriptor(args, table):

@@ -2,7 +2,7 @@
 80 random descriptors of the whole request box.
 
     python benchmarks/bench_stability.py CKPT [CKPT ...] [--minutes 1] [--data DIR] [--random 80]
-        [--unbounded-gains]
+        [--unbounded-gains] [--extrapolate-coupling]
 
 For each checkpoint, ``walknet.evaluation.check_stability`` (the check ``walknet eval`` runs, with
 its thresholds) over two descriptor sets: the corners (direction +-1, valence and arousal 0 and 4,
@@ -11,7 +11,8 @@ each pure signature and function) and ``--random`` descriptors drawn over the re
 checkpoint trained with free-running chains is measured on descriptors its chains did not hold.
 A descriptor passes when it is never re-seeded, at most 1% of its 2 s windows are frozen and at
 most 1% of its frames leave the data's range by more than 10% of it. The generator runs with
-its default settings (gains bounded), or with ``--unbounded-gains``.
+its default settings (gains bounded, the coupling gains held to the labels' affect range), or
+with ``--unbounded-gains`` / ``--extrapolate-coupling``.
 """
 from __future__ import annotations
 
@@ -56,26 +57,32 @@ def main() -> None:
     p.add_argument("--data", type=Path, default=root.parent / "shared" / "data" / "bandai")
     p.add_argument("--unbounded-gains", action="store_true",
                    help="GeneratorConfig(bound_gains=False) instead of the default")
+    p.add_argument("--extrapolate-coupling", action="store_true",
+                   help="GeneratorConfig(hold_coupling=False) instead of the default")
     args = p.parse_args()
     torch.set_num_threads(1)
     # Re-seed warnings would flood the output; the table counts them.
     logging.getLogger("walknet.generator").setLevel(logging.ERROR)
-    config = GeneratorConfig(bound_gains=not args.unbounded_gains)
+    config = GeneratorConfig(bound_gains=not args.unbounded_gains,
+                             hold_coupling=not args.extrapolate_coupling)
     cks = [Checkpoint.load(c) for c in args.checkpoints]
     corpus = Corpus.from_folder(args.data, skeleton=cks[0].skeleton.fingerprint())
-    print(f"stability over {args.minutes:g} min per descriptor: the {len(descriptor_corners(cks[0].table))} "
+    n_corners = len(descriptor_corners(cks[0].table))
+    print(f"stability over {args.minutes:g} min per descriptor: the {n_corners} "
           f"corners, and {args.random} random descriptors of the request box (seed {RANDOM_SEED}); "
-          f"gains {'bounded' if config.bound_gains else 'unbounded'}")
+          f"gains {'bounded' if config.bound_gains else 'unbounded'}, coupling "
+          f"{'held to the labels' if config.hold_coupling else 'extrapolated'}")
     print(f"{'checkpoint':<44}{'set':<8}{'stable':>8}{'reseeds':>9}{'frozen':>8}{'out':>6}")
     ranges = {}
     for path, ck in zip(args.checkpoints, cks):
         key = ck.spec.reference.tobytes() if ck.spec.reference is not None else None
         if key not in ranges:
             ranges[key] = DataRanges.from_corpus(corpus, spec=ck.spec)
-        z = request_box_descriptors(ck.table, args.random,
-                                    torch.Generator().manual_seed(RANDOM_SEED))
-        sets = {"corners": descriptor_corners(ck.table),
-                "random": [Descriptor.from_vector(r, ck.table) for r in z]}
+        sets = {"corners": descriptor_corners(ck.table)}
+        if args.random > 0:     # --random 0: the corners only
+            z = request_box_descriptors(ck.table, args.random,
+                                        torch.Generator().manual_seed(RANDOM_SEED))
+            sets["random"] = [Descriptor.from_vector(r, ck.table) for r in z]
         for name, descriptors in sets.items():
             m = measure(ck, ranges[key], descriptors, args.minutes, config)
             print(f"{str(path)[-44:]:<44}{name:<8}{m['stable']:>5}/{m['n']:<2}{m['reseeds']:>9}"

@@ -270,6 +270,38 @@ def test_a_descriptor_beyond_the_training_labels_is_held_at_the_trained_range(ck
     assert batch.bounded.tolist()[1] == 0 and batch.bounded[0] == single.bounded[0] > 0
 
 
+def test_beyond_the_labels_affect_the_coupling_stays_at_the_labels_and_the_past_extrapolates(ckpt):
+    from walknet.generator import HELD_GAINS
+
+    at_labels = Descriptor(valence=3.0, arousal=1.0, direction=1.0)   # BEYOND held to 1-3
+    held = BatchGenerator(ckpt, 1, rng=3)                              # hold_coupling: default
+    free = BatchGenerator(ckpt, 1, rng=3, config=GeneratorConfig(hold_coupling=False))
+    labels = BatchGenerator(ckpt, 1, rng=3)
+    for _ in range(20):
+        a, b, c = held.step([BEYOND]), free.step([BEYOND]), labels.step([at_labels])
+    g_held, g_free = held_gains(held), held_gains(free)
+    labels_gains, _ = ckpt.gain_bounds.apply(ckpt.model().gains(
+        torch.from_numpy(at_labels.to_vector(ckpt.table)[None]).float()))
+    for name in g_held._fields:
+        if name in HELD_GAINS:
+            assert torch.equal(getattr(g_held, name), getattr(labels_gains, name)), name
+        else:   # the past's gains follow the descriptor, as without holding
+            assert torch.equal(getattr(g_held, name), getattr(g_free, name)), name
+    assert not torch.equal(g_held.gA, labels_gains.gA)
+    # So the corner walks unlike both the unheld model and the labels' own corner.
+    assert not np.allclose(a[0].rotations, b[0].rotations)
+    assert not np.allclose(a[0].rotations, c[0].rotations)
+
+
+def test_holding_the_coupling_changes_nothing_inside_the_labels_affect_range(ckpt):
+    inside = Descriptor(valence=1.5, arousal=3.0, direction=-0.5, signature={"neutral": 0.5,
+                                                                              "elderly": 0.5})
+    held = Generator(ckpt, rng=5)
+    free = Generator(ckpt, rng=5, config=GeneratorConfig(hold_coupling=False))
+    for _ in range(20):
+        np.testing.assert_array_equal(held.step(inside).rotations, free.step(inside).rotations)
+
+
 def test_gain_bounds_survive_a_save_and_files_without_them_run_unbounded(ckpt, tmp_path):
     back = Checkpoint.load(ckpt.save(tmp_path / "b.safetensors"))
     for a, b in zip(back.gain_bounds.lo + back.gain_bounds.hi, ckpt.gain_bounds.lo + ckpt.gain_bounds.hi):

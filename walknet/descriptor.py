@@ -26,6 +26,9 @@ log = logging.getLogger(__name__)
 VALENCE_RANGE = (0.0, 4.0)
 AROUSAL_RANGE = (0.0, 4.0)
 DIRECTION_RANGE = (-1.0, 1.0)
+# The valence and arousal labels a model is trained on (the paper's 1, 2, 3): what lies beyond
+# them in the request ranges above is extrapolation.
+LABEL_AFFECT_RANGE = (1.0, 3.0)
 
 
 def _check_names(kind: str, names) -> list[str]:

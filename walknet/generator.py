@@ -37,12 +37,17 @@ import torch
 
 from walknet.bvh import Motion, Pose
 from walknet.checkpoint import Checkpoint, CheckpointMismatch, check_skeleton
-from walknet.descriptor import Descriptor
+from walknet.descriptor import LABEL_AFFECT_RANGE, Descriptor
 from walknet.features import (BatchPoseDecoder, PoseDecoder, RootState, motion_to_raw,
                               raw_to_motion)
 from walknet.footlock import FootLock, FootLockConfig, foot_point_joints, planted_heights
 
 log = logging.getLogger(__name__)
+
+
+# The gains GeneratorConfig.hold_coupling takes at the labels' valence and arousal: the
+# visible-hidden factor gains and the static biases (walknet.fcrbm.Gains).
+HELD_GAINS = ("gW", "a_z", "b_z")
 
 
 @dataclass
@@ -99,6 +104,25 @@ class GeneratorConfig:
                    figures). A single agent whose gains are held steps in the factored form, not
                    the collapsed one (held gains are not linear in z): about twice the time per
                    frame.
+    hold_coupling: beyond the labels' valence and arousal (1-3, ``LABEL_AFFECT_RANGE``), take
+                   the visible-hidden factor gains and the static biases (``HELD_GAINS``) at the
+                   descriptor with its valence and arousal held to 1-3; the gains on the past
+                   frames still follow it (bounded as above). Inside 1-3 nothing changes. Why:
+                   traced on the corners that freeze (the elderly walk at valence 0, arousal 0;
+                   the masculine run at valence 4, arousal 0), the extrapolated visible-hidden
+                   gains alone freeze the figure, while the same corner with only them held at
+                   the labels' range walks. The corners still walk unlike the labels' own
+                   (valence 0, arousal 0: 0.39 m/s at 98 steps/min, against 0.46 and 92 unheld
+                   and 0.49 and 78 at valence 1, arousal 1). On by default (shipped model,
+                   walknet/data/LICENSE-checkpoint.md, "Gain bounds"): 73 instead of 68 of the
+                   80 corners stable for 10 minutes (8 fixed, 3 broken; the 7 left all at valence
+                   0), 72 against 73 of 80 random descriptors for a minute, every check of
+                   ``walknet eval`` inside 1-3 the same; the 26 generated walks of
+                   bench_balance.py --generated fell 145 times in 20 s instead of 188 (7 against
+                   8 without a fall) and 520 in 60 s instead of 604 in the balance mode. Holding
+                   only the visible-hidden gains kept 71 corners, adding the past-to-hidden gains
+                   70; holding every gain (no extrapolation at all) 76 but makes 0 and 4 mean 1
+                   and 3.
     """
 
     n_gibbs: int = 1
@@ -108,6 +132,7 @@ class GeneratorConfig:
     foot_lock: bool = False
     lock: FootLockConfig = field(default_factory=FootLockConfig)
     bound_gains: bool = True
+    hold_coupling: bool = True
 
     def __post_init__(self):
         if not isinstance(self.n_gibbs, int) or isinstance(self.n_gibbs, bool) or self.n_gibbs < 0:
@@ -431,12 +456,32 @@ class BatchGenerator:
                 if self._bounds is not None:
                     gains, moved = self._bounds.apply(self._model.gains(z))
                     self.bounded = moved.numpy().astype(int)
+                held = False
+                if self.config.hold_coupling:
+                    gains, held = self._hold_coupling(z, gains)
                 # Held gains are no longer linear in z: the collapsed form cannot express them.
-                if self._basis is not None and not self.bounded.any():
+                if self._basis is not None and not self.bounded.any() and not held:
                     self._context = _Collapsed(self._basis, z)
                 else:
                     self._context = _Factored(self._model, self._U,
                                               self._model.gains(z) if gains is None else gains)
+
+    def _hold_coupling(self, z: torch.Tensor, gains):
+        """(gains, whether any agent's changed): the ``HELD_GAINS`` taken at the descriptor with
+        valence and arousal held to the labels' range, the others ``z``'s (both bounded as
+        configured); see GeneratorConfig.hold_coupling."""
+        lo, hi = LABEL_AFFECT_RANGE
+        zh = z.clone()
+        for i in (self.table.valence_index, self.table.arousal_index):
+            zh[:, i] = zh[:, i].clamp(lo, hi)
+        changed = bool((zh != z).any())
+        if not changed:
+            return gains, False
+        own = self._model.gains(z) if gains is None else gains
+        at_labels = self._model.gains(zh)
+        if self._bounds is not None:
+            at_labels, _ = self._bounds.apply(at_labels)
+        return own._replace(**{g: getattr(at_labels, g) for g in HELD_GAINS}), True
 
     @torch.inference_mode()
     def _predict(self, window: torch.Tensor, frame: int) -> torch.Tensor:

@@ -86,9 +86,9 @@ class GeneratorConfig:
                    and 3.3 in recorded walks), and a physics tracker following it needs 1.6 times
                    the assist (1.18 against 0.72 m g). Off: the root path is the integral of the
                    model's predicted velocities. In the balance mode the 26 generated walks of
-                   bench_balance.py --generated, generated with it, fell 186 times (7 without a
-                   fall) against 188 (8): the tracker's own stance anchoring already holds the
-                   planted feet.
+                   bench_balance.py --generated, generated with it (before hold_coupling), fell
+                   186 times (7 without a fall) against 188 (8): the tracker's own stance
+                   anchoring already holds the planted feet.
     lock:          the foot lock's thresholds.
     bound_gains:   hold every context gain within the range the training descriptors gave it
                    (the checkpoint's :class:`walknet.fcrbm.GainBounds`; files without them are

@@ -121,8 +121,9 @@ class GeneratorConfig:
                    bench_balance.py --generated fell 145 times in 20 s instead of 188 (7 against
                    8 without a fall) and 520 in 60 s instead of 604 in the balance mode. Holding
                    only the visible-hidden gains kept 71 corners, adding the past-to-hidden gains
-                   70; holding every gain (no extrapolation at all) 76 but makes 0 and 4 mean 1
-                   and 3.
+                   70, all but those 75, all but the past-to-visible ones 72; holding every gain
+                   (no extrapolation at all) 76 but makes 0 and 4 mean 1 and 3: the more is held,
+                   the nearer that, so the held set stops where the traced freeze was undone.
     """
 
     n_gibbs: int = 1

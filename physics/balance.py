@@ -179,7 +179,7 @@ class BalanceConfig:
     step_drift: float = 0.0
     # Over every walking take of the corpus (617, tracked whole from frame 0; all_walks_balance.txt)
     # 8 fall; in the first one traced (walk-turn-right masculine_006) the swing foot, aimed up to
-    # 0.6 m off, hovered 2-9 cm above the floor with the leg straight until the fall. Shortening
+    # 0.6 m off, hovered 1-3 cm above the floor with the leg straight until the fall. Shortening
     # each capture-point step to the leg's reach from where the hip will be at touchdown (hip to
     # ankle, knee straight) fixed 6 of the 8 and broke 6 others: 609 of 617 either way (8 falls).
     # From the current hip instead of the one at touchdown, 285 of the first 302 (298 as set).

@@ -100,7 +100,7 @@ def run_setting(motions, models, starts, setting: dict, progress: bool = True,
         drift += result.fall_reasons.count("path drift")
         clean += result.falls == 0
         if result.falls:
-            fallen.append({"take": name, "start": start, "frames": clip.num_frames,
+            fallen.append({"take": name, "start": start, "seconds": clip.num_frames / clip.fps,
                            "times": list(result.fall_times), "reasons": list(result.fall_reasons)})
         mpjpe[start].append(metrics.mpjpe_cm(result.physics.world_positions(),
                                              result.placed.world_positions()))
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
         if args.list_falls:
             for f in r["fallen"]:
                 falls = ", ".join(f"{t:.1f} s ({why})" for t, why in zip(f["times"], f["reasons"]))
-                print(f"    fell: {f['take']} from frame {f['start']} ({f['frames'] / 30:.1f} s): "
+                print(f"    fell: {f['take']} from frame {f['start']} ({f['seconds']:.1f} s): "
                       + falls, flush=True)
     return 0
 

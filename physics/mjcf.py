@@ -95,6 +95,14 @@ class HumanoidConfig:
                       tissue yields a few millimetres and stands on its face; the centre of
                       pressure then has the sole to move on. Measured against 0.01 s, the
                       body's: physics/balance.py, the note on BalanceConfig.w_foot_stance.
+    noslip_iterations: iterations of MuJoCo's noslip solver after each step (0: off). MuJoCo's
+                      soft contacts let a loaded foot creep over the floor a little; the noslip
+                      pass removes that slip from the friction forces. Measured at 10 against 0
+                      on the 22 recorded walks of benchmarks/results/tracking_table.txt (balance
+                      mode): the physics feet slide 4.7 instead of 5.9 cm/s (median), MPJPE
+                      median 3.6 instead of 4.0 cm (worst 9.8, 13.4), pushes survived 43 of 44
+                      (42), no walk falls either way; the 26 generated walks of
+                      bench_balance.py --generated (20 s) fall 136 times instead of 145.
     """
 
     body_mass: float = 73.0
@@ -111,6 +119,7 @@ class HumanoidConfig:
     friction: float = 1.0
     torsional_friction: float = 0.0
     sole_timeconst: float = 0.03
+    noslip_iterations: int = 10
 
     def validated(self) -> "HumanoidConfig":
         for name in ("body_mass", "timestep", "stiffness_hz", "stance_stiffness_hz",
@@ -130,6 +139,10 @@ class HumanoidConfig:
             raise ModelBuildError(f"HumanoidConfig.sole_timeconst must be at least two timesteps "
                                   f"({2 * self.timestep:g} s; MuJoCo's contacts are unstable "
                                   f"below), got {self.sole_timeconst!r}")
+        if not (isinstance(self.noslip_iterations, int) and not isinstance(
+                self.noslip_iterations, bool) and self.noslip_iterations >= 0):
+            raise ModelBuildError(f"HumanoidConfig.noslip_iterations must be an integer >= 0, "
+                                  f"got {self.noslip_iterations!r}")
         if self.sex not in anth.SEXES:
             raise ModelBuildError(f"HumanoidConfig.sex must be one of {anth.SEXES}, "
                                   f"got {self.sex!r}")
@@ -342,7 +355,8 @@ def _xml(layout: HumanoidLayout, parts: dict, ranges: dict | None, gains: dict |
     root = ET.Element("mujoco", model=f"walknet_{sk.fingerprint()}")
     ET.SubElement(root, "compiler", angle="radian", autolimits="true")
     ET.SubElement(root, "option", timestep=_f(cfg.timestep), integrator="implicitfast",
-                  solver="Newton", iterations="30", ls_iterations="10")
+                  solver="Newton", iterations="30", ls_iterations="10",
+                  noslip_iterations=str(cfg.noslip_iterations))
     default = ET.SubElement(root, "default")
     ET.SubElement(default, "joint", damping=_f(cfg.joint_damping))
     # Contacts three timesteps stiff (MuJoCo's floor is two): with the default 0.02 s a planted

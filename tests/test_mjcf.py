@@ -147,6 +147,18 @@ def test_torsional_friction_is_off_by_default_and_an_option(humanoid, walk):
         build_humanoid(walk.skeleton, HumanoidConfig(torsional_friction=-1.0), reference=walk)
 
 
+def test_the_noslip_pass_is_on_by_default_and_an_option(humanoid, walk):
+    # MuJoCo's soft contacts let a loaded sole creep; the noslip pass removes that slip
+    # (HumanoidConfig.noslip_iterations: its effect is measured in tracking_table.txt).
+    assert humanoid.model.opt.noslip_iterations == HumanoidConfig().noslip_iterations > 0
+    soft = load_humanoid(build_humanoid(walk.skeleton, HumanoidConfig(noslip_iterations=0),
+                                        reference=walk)).model
+    assert soft.opt.noslip_iterations == 0
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ModelBuildError, match="noslip_iterations"):
+            build_humanoid(walk.skeleton, HumanoidConfig(noslip_iterations=bad), reference=walk)
+
+
 def test_building_is_deterministic(walk):
     assert build_humanoid(walk.skeleton, reference=walk) == build_humanoid(walk.skeleton,
                                                                            reference=walk)

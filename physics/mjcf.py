@@ -85,7 +85,11 @@ class HumanoidConfig:
                       planted foot pivots freely. Measured on 22 recorded Bandai walks at a 4 Hz
                       assist, 0.02 changes the worst MPJPE only from 4.4 to 4.3 cm, and it made
                       the balance mode (tuned without it) fall on 5 of 7 recorded walks instead of
-                      3 of 7, so it is off.
+                      3 of 7, so it is off. Measured again on December 22 with the noslip pass
+                      (0.02 against 0): the 22 recorded walks of tracking_table.txt 22 of 22
+                      either way, the physics feet sliding 4.1 against 4.7 cm/s, pushes 44 of
+                      44 against 43, but MPJPE median 4.2 against 3.6 cm (13 under 5 cm against
+                      15); the 26 generated walks (20 s) 149 falls against 136. Still off.
     sole_timeconst:   contact time constant (MuJoCo solref, s) of the foot and toe boxes; MuJoCo
                       averages it with the floor's (3 timesteps, 0.01 s), so their contacts get
                       0.02 s at the default. Why

@@ -189,6 +189,28 @@ def time_budget(result, tracker) -> str:
             f"{AIM:g}x): " + ", ".join(f"{k} {per_s * v:.0f}" for k, v in parts.items()))
 
 
+def noslip_cost(model, motion, repeats: int) -> list[str]:
+    """Real-time factors of PD and balance with MuJoCo's noslip pass as the model sets it
+    (HumanoidConfig.noslip_iterations) and switched off, the four runs alternated ``repeats``
+    times in this process and the best of each kept, so the machine's load falls on both."""
+    best: dict = {}
+    for _ in range(repeats):
+        for mode in ("pd", "balance"):
+            for off in (False, True):
+                tracker = Tracker(model, motion, mode_config(mode))
+                if off:
+                    tracker.model.opt.noslip_iterations = 0
+                key = (mode, off, tracker.model.opt.noslip_iterations)
+                best[key] = max(best.get(key, 0.0), tracker.run().realtime_factor)
+    out = []
+    for mode in ("pd", "balance"):
+        (on_key,) = [k for k in best if k[0] == mode and not k[1]]
+        (off_key,) = [k for k in best if k[0] == mode and k[1]]
+        out.append(f"  {mode:8s} noslip {on_key[2]}: {best[on_key]:5.1f}x, off: "
+                   f"{best[off_key]:5.1f}x, ratio {best[on_key] / best[off_key]:.2f}")
+    return out
+
+
 def solver_table(tracker, repeats: int = 200) -> list[tuple[str, float, str]]:
     """Re-solve one controller state's condensed QP with each available casadi plugin."""
     import casadi as ca
@@ -547,6 +569,9 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-smoothing", type=float, default=0.0, metavar="SECONDS",
                     help="balance mode on whole takes: smooth the reference's pose over time "
                          "first (RepairConfig.pose_smoothing_s; default 0, off)")
+    ap.add_argument("--noslip-cost", action="store_true",
+                    help="also time PD and balance with MuJoCo's noslip pass off, alternated "
+                         "with the model's setting (single-take run only)")
     ap.add_argument("--unbounded-gains", action="store_true",
                     help="with --generated: GeneratorConfig(bound_gains=False)")
     args = ap.parse_args(argv)
@@ -606,6 +631,9 @@ def main(argv=None) -> int:
     for name, us, status in rows:
         ratio = f"{us / base:6.2f}x daqp" if base else ""
         print(f"  {name:8s} {us:9.0f} us  {ratio}  {status}")
+    if args.noslip_cost:
+        print(f"\nthe noslip pass's cost (best of {args.repeats}, alternated):")
+        print("\n".join(noslip_cost(model, motion, args.repeats)))
     return 0
 
 

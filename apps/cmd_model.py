@@ -213,6 +213,10 @@ def add_sampling_options(parser) -> None:
                              "gains and static biases follow the descriptor too "
                              "(GeneratorConfig(hold_coupling=False); by default they stay at the "
                              "labels' range and only the past's gains extrapolate)")
+    parser.add_argument("--no-freeze-watchdog", action="store_true",
+                        help="let a figure whose body has stopped moving stand frozen instead of "
+                             "re-seeding it (GeneratorConfig(freeze_s=0); walknet eval's "
+                             "stability check always runs without the watchdog)")
 
 
 def generator_config(args):
@@ -222,6 +226,8 @@ def generator_config(args):
     if args.n_gibbs is not None and args.n_gibbs < 0:
         raise UserError(f"--n-gibbs must be >= 0, got {args.n_gibbs}")
     kw = {} if args.n_gibbs is None else {"n_gibbs": args.n_gibbs}
+    if args.no_freeze_watchdog:
+        kw["freeze_s"] = 0.0
     return GeneratorConfig(foot_lock=args.foot_lock, bound_gains=not args.unbounded_gains,
                            hold_coupling=not args.extrapolate_coupling, **kw)
 
@@ -282,10 +288,11 @@ def run_generate(args) -> int:
     if args.json is not None:
         doc = {"fps": gen.fps, "frames": frames, "descriptor": used.to_dict(),
                "checkpoint": str(path), "seed": args.seed, "reseeds": gen.reseeds,
+               "freezes": gen.freezes,
                "generator": gen.config.to_dict(), "root": path_rows}
         tmp = args.json.with_name(args.json.name + ".tmp")
         tmp.write_text(json.dumps(doc, indent=1))
         os.replace(tmp, args.json)
     print(f"wrote {args.out}: {frames} frames ({frames / gen.fps:.2f} s at {gen.fps:g} fps), "
-          f"{gen.reseeds} re-seeds")
+          f"{gen.reseeds} re-seeds ({gen.freezes} of them frozen figures)")
     return 0

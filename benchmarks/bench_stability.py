@@ -2,7 +2,7 @@
 80 random descriptors of the whole request box.
 
     python benchmarks/bench_stability.py CKPT [CKPT ...] [--minutes 1] [--data DIR] [--random 80]
-        [--unbounded-gains] [--extrapolate-coupling]
+        [--unbounded-gains] [--extrapolate-coupling] [--watchdog]
 
 For each checkpoint, ``walknet.evaluation.check_stability`` (the check ``walknet eval`` runs, with
 its thresholds) over two descriptor sets: the corners (direction +-1, valence and arousal 0 and 4,
@@ -12,7 +12,9 @@ checkpoint trained with free-running chains is measured on descriptors its chain
 A descriptor passes when it is never re-seeded, at most 1% of its 2 s windows are frozen and at
 most 1% of its frames leave the data's range by more than 10% of it. The generator runs with
 its default settings (gains bounded, the coupling gains held to the labels' affect range), or
-with ``--unbounded-gains`` / ``--extrapolate-coupling``.
+with ``--unbounded-gains`` / ``--extrapolate-coupling``; the check always runs without the freeze
+watchdog (``GeneratorConfig.freeze_s``). ``--watchdog`` then runs each set again as a user gets
+it, the watchdog on, and counts the frozen figures it re-seeds, per descriptor.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ from walknet.descriptor import Descriptor  # noqa: E402
 from walknet.evaluation import (DataRanges, StabilityConfig, check_stability,  # noqa: E402
                                 descriptor_corners)
 from walknet.freerun import request_box_descriptors  # noqa: E402
-from walknet.generator import GeneratorConfig  # noqa: E402
+from walknet.generator import BatchGenerator, GeneratorConfig  # noqa: E402
 
 RANDOM_SEED = 12345
 
@@ -48,6 +50,26 @@ def measure(ck: Checkpoint, ranges: DataRanges, descriptors, minutes: float,
             "out": sum(r["out_of_range_fraction"] > 0.01 for r in rows)}
 
 
+def watchdog_reseeds(ck: Checkpoint, descriptors, minutes: float,
+                     config: GeneratorConfig) -> tuple[int, int, list[tuple[str, int]]]:
+    """The descriptors run ``minutes`` together (seed 0, as the check) with the freeze watchdog
+    on: (re-seeds, of them freezes, [(descriptor, re-seeds)] for those re-seeded)."""
+    if not config.freeze_s:
+        config = GeneratorConfig(**{**config.to_dict(), "freeze_s": GeneratorConfig().freeze_s})
+    gen = BatchGenerator(ck, len(descriptors), rng=0, config=config)
+    for _ in range(int(round(minutes * 60 * gen.fps))):
+        gen.step(descriptors)
+    hit = [(corner_name(descriptors[i]), int(gen.reseeds_per_agent[i]))
+           for i in range(len(descriptors)) if gen.reseeds_per_agent[i]]
+    return gen.reseeds, gen.freezes, hit
+
+
+def corner_name(d: Descriptor) -> str:
+    sig = max(d.signature, key=d.signature.get)
+    fun = max(d.function, key=d.function.get)
+    return f"D{d.direction:+.2g} v{d.valence:.2g} a{d.arousal:.2g} {sig} {fun}"
+
+
 def main() -> None:
     root = Path(__file__).resolve().parents[1]
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -59,6 +81,9 @@ def main() -> None:
                    help="GeneratorConfig(bound_gains=False) instead of the default")
     p.add_argument("--extrapolate-coupling", action="store_true",
                    help="GeneratorConfig(hold_coupling=False) instead of the default")
+    p.add_argument("--watchdog", action="store_true",
+                   help="also count the re-seeds of the freeze watchdog (GeneratorConfig.freeze_s), "
+                        "which the check itself runs without")
     args = p.parse_args()
     torch.set_num_threads(1)
     # Re-seed warnings would flood the output; the table counts them.
@@ -87,6 +112,11 @@ def main() -> None:
             m = measure(ck, ranges[key], descriptors, args.minutes, config)
             print(f"{str(path)[-44:]:<44}{name:<8}{m['stable']:>5}/{m['n']:<2}{m['reseeds']:>9}"
                   f"{m['frozen']:>8}{m['out']:>6}", flush=True)
+            if args.watchdog:
+                total, freezes, hit = watchdog_reseeds(ck, descriptors, args.minutes, config)
+                print(f"    with the freeze watchdog: {total} re-seeds ({freezes} frozen figures) "
+                      f"at {len(hit)} of {len(descriptors)}"
+                      + "".join(f"\n      {n}: {k}" for n, k in hit), flush=True)
     print("stable: descriptors that pass; reseeds: runaway recoveries in all; frozen / out: "
           "descriptors with more than 1% of windows frozen / frames out of range")
 

@@ -347,3 +347,79 @@ def test_the_shipped_checkpoint_walks_every_zone_of_the_labels_range_without_a_r
     for _ in range(20 * 30):
         gen.step(zones)
     assert gen.reseeds_per_agent.tolist() == [0] * len(zones)
+
+
+def _frozen_agent(batch, agent: int):
+    """Patch ``batch`` so that ``agent`` repeats the last frame of its window for good."""
+    real = batch._predict
+
+    def stuck(window, frame):
+        x = real(window, frame).clone()
+        x[agent] = window[agent, -1]
+        return x
+
+    return stuck
+
+
+def test_a_frozen_body_is_reseeded_and_the_others_walk_on(ckpt, caplog, monkeypatch):
+    batch = BatchGenerator(ckpt, 3, rng=0)
+    monkeypatch.setattr(batch, "_predict", _frozen_agent(batch, 1))
+    window_s = batch.config.freeze_s
+    with caplog.at_level(logging.WARNING, logger="walknet.generator"):
+        for _ in range(int(1.5 * window_s * batch.fps)):
+            batch.step([Descriptor()] * 3)
+    # Frozen for a whole window, checked every quarter of one: re-seeded within 1.25 windows.
+    assert batch.freezes >= 1 and batch.reseeds == batch.freezes
+    assert batch.reseeds_per_agent[[0, 2]].tolist() == [0, 0]
+    assert "has frozen" in caplog.text and "re-seeding" in caplog.text
+
+
+def test_the_reseeded_agent_restarts_from_the_neutral_window(ckpt, monkeypatch):
+    batch = BatchGenerator(ckpt, 2, rng=0)
+    monkeypatch.setattr(batch, "_predict", _frozen_agent(batch, 0))
+    while batch.freezes == 0:
+        batch.step([Descriptor()] * 2)
+    np.testing.assert_allclose(batch.window[0], ckpt.neutral_window, atol=0)
+
+
+def test_without_the_watchdog_a_frozen_body_stays_frozen(ckpt, monkeypatch):
+    batch = BatchGenerator(ckpt, 2, rng=0, config=GeneratorConfig(freeze_s=0.0))
+    monkeypatch.setattr(batch, "_predict", _frozen_agent(batch, 0))
+    for _ in range(int(3 * GeneratorConfig().freeze_s * batch.fps)):
+        batch.step([Descriptor()] * 2)
+    assert batch.reseeds == 0 and batch.freezes == 0
+    for bad in ({"freeze_s": -1.0}, {"freeze_s": float("nan")}, {"freeze_rad": 0.0}):
+        with pytest.raises(ValueError, match="freeze"):
+            GeneratorConfig(**bad)
+
+
+def test_the_shipped_models_walks_are_not_taken_for_frozen_ones():
+    path = default_checkpoint_path()
+    if not path.exists():
+        pytest.skip(f"the shipped checkpoint {path} is absent")
+    descs = [Descriptor(), Descriptor(valence=1.0, arousal=1.0), Descriptor(valence=3.0, arousal=3.0),
+             Descriptor(function="run"), Descriptor(direction=1.0, signature="elderly")]
+    batch = BatchGenerator(Checkpoint.load(path), len(descs), rng=0)
+    for _ in range(int(30 * batch.fps)):
+        batch.step(descs)
+    assert batch.freezes == 0
+
+
+def test_the_stability_check_measures_the_model_without_the_watchdog(ckpt, monkeypatch):
+    import walknet.generator as generator
+    from walknet.evaluation import DataRanges, StabilityConfig, check_stability
+    from _model_helpers import synthetic_corpus
+
+    seen = []
+    real = generator.BatchGenerator
+
+    class Recording(real):
+        def __init__(self, *args, **kw):
+            super().__init__(*args, **kw)
+            seen.append(self.config)
+
+    monkeypatch.setattr(generator, "BatchGenerator", Recording)
+    ranges = DataRanges.from_corpus(synthetic_corpus(), spec=ckpt.spec)
+    check_stability(ckpt, ranges, StabilityConfig(minutes=0.05), corners=[Descriptor()],
+                    generator_config=GeneratorConfig(freeze_s=2.0))
+    assert [c.freeze_s for c in seen] == [0.0]

@@ -38,7 +38,7 @@ from __future__ import annotations
 import logging
 import math
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from itertools import product
 from typing import Callable, Sequence
 
@@ -716,8 +716,9 @@ def check_stability(checkpoint, ranges: DataRanges, config: StabilityConfig = St
                     corners: Sequence[Descriptor] | None = None, generator_config=None,
                     rng: int = 0, progress: bool = False) -> Check:
     """``config.minutes`` of generation at every corner at once (one BatchGenerator agent each):
-    no re-seed, no frozen window, no frame out of the data's ranges (see StabilityConfig)."""
-    from walknet.generator import BatchGenerator
+    no re-seed, no frozen window, no frame out of the data's ranges (see StabilityConfig).
+    ``generator_config``'s freeze watchdog is turned off (GeneratorConfig.freeze_s)."""
+    from walknet.generator import BatchGenerator, GeneratorConfig
 
     ck = checkpoint if isinstance(checkpoint, Checkpoint) else Checkpoint.load(checkpoint)
     if list(ck.spec.columns) != list(ranges.raw_columns):
@@ -730,7 +731,10 @@ def check_stability(checkpoint, ranges: DataRanges, config: StabilityConfig = St
                                  "DataRanges.from_corpus(corpus, spec=checkpoint.spec)")
     corners = list(corners) if corners is not None else descriptor_corners(ck.table)
     n = len(corners)
-    gen = BatchGenerator(ck, n, rng=rng, config=generator_config)
+    # The freeze watchdog stays off here: this check measures whether the model itself freezes,
+    # and a watchdog's re-seed would hide a frozen figure behind a pose jump.
+    gen = BatchGenerator(ck, n, rng=rng,
+                         config=replace(generator_config or GeneratorConfig(), freeze_s=0.0))
     W = max(2, int(round(config.window_s * gen.fps)))
     frames = max(W, int(round(config.minutes * 60 * gen.fps)))
     span = ranges.hi - ranges.lo

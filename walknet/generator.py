@@ -124,6 +124,21 @@ class GeneratorConfig:
                    70, all but those 75, all but the past-to-visible ones 72; holding every gain
                    (no extrapolation at all) 76 but makes 0 and 4 mean 1 and 3: the more is held,
                    the nearer that, so the held set stops where the traced freeze was undone.
+    freeze_s:      the freeze watchdog's window, seconds (0: no watchdog). An agent whose body
+                   has barely moved over the last ``freeze_s`` is re-seeded from the neutral
+                   window like a runaway (logged, counted in ``reseeds`` and ``freezes``): its
+                   next frame jumps back to a recorded walking pose, where the figure would
+                   otherwise stand, or glide, as a statue for good. Checked every quarter window
+                   once an agent has a whole window since its last (re-)seed. On by default: the
+                   shipped model freezes at 6 of the 80 corners of the descriptor space within
+                   10 minutes (benchmarks/results/eval.txt), all at valence 0. The stability
+                   checks (``walknet eval``, bench_stability.py, bench_generation.py) turn it
+                   off, since they measure whether the model itself freezes.
+    freeze_rad:    liveliness below which the body counts as frozen: the mean, over the
+                   body-joint rotations, of each one's standard deviation over the window, in
+                   radians (``walknet.evaluation.window_liveliness``). 0.012 is the eval's own
+                   frozen line on the shipped corpus: a quarter of the 5th percentile of recorded
+                   2 s windows (0.049 rad).
     """
 
     n_gibbs: int = 1
@@ -134,6 +149,8 @@ class GeneratorConfig:
     lock: FootLockConfig = field(default_factory=FootLockConfig)
     bound_gains: bool = True
     hold_coupling: bool = True
+    freeze_s: float = 2.0
+    freeze_rad: float = 0.012
 
     def __post_init__(self):
         if not isinstance(self.n_gibbs, int) or isinstance(self.n_gibbs, bool) or self.n_gibbs < 0:
@@ -143,10 +160,13 @@ class GeneratorConfig:
             self.lock = FootLockConfig(**self.lock)
         if not isinstance(self.lock, FootLockConfig):
             raise ValueError(f"GeneratorConfig.lock must be a FootLockConfig, got {self.lock!r}")
-        for name in ("runaway_rms", "runaway_abs"):
+        for name in ("runaway_rms", "runaway_abs", "freeze_rad"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"GeneratorConfig.{name} must be positive, got {v!r}")
+        if not (math.isfinite(self.freeze_s) and self.freeze_s >= 0):
+            raise ValueError(f"GeneratorConfig.freeze_s must be >= 0 seconds (0: no watchdog), "
+                             f"got {self.freeze_s!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -289,6 +309,14 @@ class BatchGenerator:
             self._U = torch.cat([model.Au, model.Bu], dim=1).contiguous()
         self._bounds = ck.gain_bounds if self.config.bound_gains else None
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
+        # The freeze watchdog's columns: body-joint rotations (not the root's), and their scale
+        # in radians per normalised unit.
+        self._lively = np.array([i for i, c in enumerate(self.spec.kept_columns)
+                                 if c.endswith(("rot_x", "rot_y", "rot_z"))
+                                 and not c.startswith("root.")], dtype=int)
+        self._lively_rad = np.asarray(self.spec.std, dtype=np.float64)[self._lively]
+        self._freeze_w = (max(2, int(round(self.config.freeze_s * self.fps)))
+                          if self.config.freeze_s and len(self._lively) else 0)
         self._initial_window, self._starts, self._continues = self._seed(seed_window)
         self._planted = None
         self.reset()
@@ -329,6 +357,10 @@ class BatchGenerator:
         self.bounded = np.zeros(self.n_agents, dtype=int)
         self.reseeds = 0
         self.reseeds_per_agent = np.zeros(self.n_agents, dtype=int)
+        self.freezes = 0      # re-seeds by the freeze watchdog (also counted in reseeds)
+        W = self._freeze_w
+        self._live = np.zeros((self.n_agents, W, len(self._lively)), dtype=np.float32)
+        self._live_age = np.zeros(self.n_agents, dtype=int)   # frames since the last (re-)seed
 
     def step(self, descriptors: Sequence[Descriptor], clamp: bool = False) -> list[Pose]:
         """Advance every agent one frame under its descriptor; returns one Pose per agent."""
@@ -337,6 +369,8 @@ class BatchGenerator:
         self._update_context(descriptors, clamp)
         x, reseeded = self._recover(self._predict(self._window(), self._frame))
         self._push(x)
+        if self._freeze_w:
+            reseeded = reseeded + self._frozen(x, reseeded)
         for i in reseeded:
             self._set_window(i, self._neutral)
             if self._decoder.lock is not None:
@@ -512,6 +546,32 @@ class BatchGenerator:
             self._noise = (block, cached)
         return cached[:, frame % B]
 
+    def _frozen(self, x: torch.Tensor, reseeded: list[int]) -> list[int]:
+        """Record this frame for the freeze watchdog; return the agents (not already being
+        re-seeded) whose body has not moved over the last window (GeneratorConfig.freeze_s)."""
+        W = self._freeze_w
+        self._live[:, self._frame % W] = x.numpy()[:, self._lively]
+        self._live_age += 1
+        self._live_age[reseeded] = 0
+        if self._frame % max(1, W // 4):
+            return []
+        ready = np.flatnonzero(self._live_age >= W)
+        if len(ready) == 0:
+            return []
+        live = (self._live[ready].std(axis=1) * self._lively_rad).mean(axis=1)
+        out = []
+        for i, lv in zip(ready[live < self.config.freeze_rad].tolist(),
+                         live[live < self.config.freeze_rad].tolist()):
+            self.reseeds += 1
+            self.freezes += 1
+            self.reseeds_per_agent[i] += 1
+            self._live_age[i] = 0
+            log.warning("agent %d frame %d: the body has frozen (liveliness %.4f rad over %.1f s, "
+                        "under %.4f); re-seeding from the neutral window (reseed %d)", i,
+                        self._frame, lv, W / self.fps, self.config.freeze_rad, self.reseeds)
+            out.append(i)
+        return out
+
     def _recover(self, x: torch.Tensor) -> tuple[torch.Tensor, list[int]]:
         """Replace runaway agents' frames by the neutral window's last frame (NaN compares false,
         so one test catches both kinds); returns the frames and which agents to re-seed."""
@@ -572,6 +632,11 @@ class Generator:
     @property
     def reseeds(self) -> int:
         return self._batch.reseeds
+
+    @property
+    def freezes(self) -> int:
+        """Those of the re-seeds that the freeze watchdog made (GeneratorConfig.freeze_s)."""
+        return self._batch.freezes
 
     @property
     def foot_lock(self) -> bool:

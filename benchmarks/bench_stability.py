@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+from dataclasses import replace
 from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -55,7 +56,7 @@ def watchdog_reseeds(ck: Checkpoint, descriptors, minutes: float,
     """The descriptors run ``minutes`` together (seed 0, as the check) with the freeze watchdog
     on: (re-seeds, of them freezes, [(descriptor, re-seeds)] for those re-seeded)."""
     if not config.freeze_s:
-        config = GeneratorConfig(**{**config.to_dict(), "freeze_s": GeneratorConfig().freeze_s})
+        config = replace(config, freeze_s=GeneratorConfig().freeze_s)
     gen = BatchGenerator(ck, len(descriptors), rng=0, config=config)
     for _ in range(int(round(minutes * 60 * gen.fps))):
         gen.step(descriptors)

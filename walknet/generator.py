@@ -130,10 +130,12 @@ class GeneratorConfig:
                    next frame jumps back to a recorded walking pose, where the figure would
                    otherwise stand, or glide, as a statue for good. Checked every quarter window
                    once an agent has a whole window since its last (re-)seed. On by default: the
-                   shipped model freezes at 6 of the 80 corners of the descriptor space within
-                   10 minutes (benchmarks/results/eval.txt), all at valence 0. The stability
-                   checks (``walknet eval``, bench_stability.py, bench_generation.py) turn it
-                   off, since they measure whether the model itself freezes.
+                   shipped model freezes at a few corners of the descriptor space, all at
+                   valence 0 (``bench_stability.py --watchdog``: 59 re-seeds at 7 of the 80
+                   corners in 2 minutes, none at the other 73). The stability check
+                   (``walknet.evaluation.check_stability``: ``walknet eval``,
+                   bench_stability.py, bench_generation.py) turns it off, since it measures
+                   whether the model itself freezes.
     freeze_rad:    liveliness below which the body counts as frozen: the mean, over the
                    body-joint rotations, of each one's standard deviation over the window, in
                    radians (``walknet.evaluation.window_liveliness``). 0.012 is the eval's own

@@ -106,7 +106,10 @@ class HumanoidConfig:
                       mode): the physics feet slide 4.7 instead of 5.9 cm/s (median), MPJPE
                       median 3.6 instead of 4.0 cm (worst 9.8, 13.4), pushes survived 43 of 44
                       (42), no walk falls either way; the 26 generated walks of
-                      bench_balance.py --generated (20 s) fall 136 times instead of 145.
+                      bench_balance.py --generated (20 s) fall 136 times instead of 145. On those
+                      26 walks 30 iterations fell 139 times and elliptic friction cones with
+                      impratio 10 on top of 10 iterations 141 (135 as set, with the generator's
+                      freeze watchdog): neither kept.
     """
 
     body_mass: float = 73.0

@@ -117,7 +117,10 @@ class BalanceConfig:
     com_horizontal: float = 5.0
     angmom_kd: float = 5.0
     w_angmom: float = 0.183326
-    # Stance contacts: acceleration that cancels slip.
+    # Stance contacts: acceleration that cancels slip. Stiffer (December 22, with the noslip
+    # pass), on the 22 recorded walks of tracking_table.txt from frame 0: slip_kd 10 slid 4.4
+    # cm/s against 4.7 with MPJPE median 3.8 cm against 3.6 (30: 4.2 cm), all 22 without a fall
+    # either way; the 26 generated walks (20 s) fell 138 times against 136. Not kept.
     slip_kd: float = 1.241903
     w_contact: float = 24.19997
     # Swing feet: world pose of the foot body. The position gain decides whether a capture-point

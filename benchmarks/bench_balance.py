@@ -194,21 +194,19 @@ def noslip_cost(model, motion, repeats: int) -> list[str]:
     (HumanoidConfig.noslip_iterations) and switched off, the four runs alternated ``repeats``
     times in this process and the best of each kept, so the machine's load falls on both."""
     best: dict = {}
+    iterations = None
     for _ in range(repeats):
         for mode in ("pd", "balance"):
             for off in (False, True):
                 tracker = Tracker(model, motion, mode_config(mode))
                 if off:
                     tracker.model.opt.noslip_iterations = 0
-                key = (mode, off, tracker.model.opt.noslip_iterations)
-                best[key] = max(best.get(key, 0.0), tracker.run().realtime_factor)
-    out = []
-    for mode in ("pd", "balance"):
-        (on_key,) = [k for k in best if k[0] == mode and not k[1]]
-        (off_key,) = [k for k in best if k[0] == mode and k[1]]
-        out.append(f"  {mode:8s} noslip {on_key[2]}: {best[on_key]:5.1f}x, off: "
-                   f"{best[off_key]:5.1f}x, ratio {best[on_key] / best[off_key]:.2f}")
-    return out
+                else:
+                    iterations = tracker.model.opt.noslip_iterations
+                best[mode, off] = max(best.get((mode, off), 0.0), tracker.run().realtime_factor)
+    return [f"  {mode:8s} noslip {iterations}: {best[mode, False]:5.1f}x, off: "
+            f"{best[mode, True]:5.1f}x, ratio {best[mode, False] / best[mode, True]:.2f}"
+            for mode in ("pd", "balance")]
 
 
 def solver_table(tracker, repeats: int = 200) -> list[tuple[str, float, str]]:

@@ -613,6 +613,14 @@ class FeatureSpec:
     def kept_columns(self) -> list[str]:
         return [c for c, k in zip(self.columns, self.keep) if k]
 
+    @property
+    def body_rotation_features(self) -> np.ndarray:
+        """(L,) the indices, among the features, of the body joints' rotations (not the root's):
+        the columns whose spread over time says whether the figure moves."""
+        return np.array([i for i, c in enumerate(self.kept_columns)
+                         if c.endswith(("rot_x", "rot_y", "rot_z")) and not c.startswith("root.")],
+                        dtype=int)
+
     def encode(self, raw: np.ndarray) -> np.ndarray:
         """Normalised features (..., D) of raw frames (..., D_raw)."""
         raw = np.asarray(raw, dtype=float)

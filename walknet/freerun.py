@@ -74,9 +74,7 @@ class Envelope:
         """frames (F, D) normalised by ``spec`` (a FeatureSpec); spans (M, S, D) recorded runs of
         S consecutive frames within a take; ``margin``: widen each feature's range by this
         fraction of it on both sides."""
-        lively = np.array([i for i, c in enumerate(spec.kept_columns)
-                           if c.endswith(("rot_x", "rot_y", "rot_z")) and not c.startswith("root.")],
-                          dtype=int)
+        lively = spec.body_rotation_features
         if len(lively) == 0:
             raise ValueError("no body-joint rotation among the features: nothing to keep moving")
         if spans.ndim != 3 or len(spans) == 0 or spans.shape[1] < 2:

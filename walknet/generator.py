@@ -38,6 +38,7 @@ import torch
 from walknet.bvh import Motion, Pose
 from walknet.checkpoint import Checkpoint, CheckpointMismatch, check_skeleton
 from walknet.descriptor import LABEL_AFFECT_RANGE, Descriptor
+from walknet.evaluation import window_liveliness
 from walknet.features import (BatchPoseDecoder, PoseDecoder, RootState, motion_to_raw,
                               raw_to_motion)
 from walknet.footlock import FootLock, FootLockConfig, foot_point_joints, planted_heights
@@ -313,9 +314,7 @@ class BatchGenerator:
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
         # The freeze watchdog's columns: body-joint rotations (not the root's), and their scale
         # in radians per normalised unit.
-        self._lively = np.array([i for i, c in enumerate(self.spec.kept_columns)
-                                 if c.endswith(("rot_x", "rot_y", "rot_z"))
-                                 and not c.startswith("root.")], dtype=int)
+        self._lively = self.spec.body_rotation_features
         self._lively_rad = np.asarray(self.spec.std, dtype=np.float64)[self._lively]
         self._freeze_w = (max(2, int(round(self.config.freeze_s * self.fps)))
                           if self.config.freeze_s and len(self._lively) else 0)
@@ -554,13 +553,14 @@ class BatchGenerator:
         W = self._freeze_w
         self._live[:, self._frame % W] = x.numpy()[:, self._lively]
         self._live_age += 1
-        self._live_age[reseeded] = 0
+        if reseeded:
+            self._live_age[reseeded] = 0
         if self._frame % max(1, W // 4):
             return []
         ready = np.flatnonzero(self._live_age >= W)
         if len(ready) == 0:
             return []
-        live = (self._live[ready].std(axis=1) * self._lively_rad).mean(axis=1)
+        live = window_liveliness(self._live[ready] * self._lively_rad)
         out = []
         for i, lv in zip(ready[live < self.config.freeze_rad].tolist(),
                          live[live < self.config.freeze_rad].tolist()):

@@ -115,6 +115,23 @@ class BalanceConfig:
     # bench_balance.py --generated did not change (2 of 26 without a fall against 1; 1,112
     # falls against 1,103).
     com_horizontal: float = 5.0
+    # The centre of mass's feedback acceleration held to com_feedback_limit m/s^2 in the floor
+    # plane (com_feedback; inf: unlimited, as before December 22). Why: a walker far off its
+    # reference (generated walks at the corners of the descriptor space, the capture point
+    # 20-50 cm off) was asked for 5 m/s^2 and more, which its feet cannot give (that needs the
+    # centre of pressure half a metre from the centre of mass); the QP made it up by throwing
+    # the trunk sideways and lunging, until the pose deviation counted as a fall. Held, the
+    # error is left to the capture-point step. Measured (December 22) with the noslip pass: the
+    # 26 generated walks of bench_balance.py --generated fell 387 times in 60 s at 4 (422
+    # unlimited; fewer falls in 12 walks, more in 5), 385 at 2 (15 and 5), 421 at 8; 20 s: 123
+    # at 4 and 125 at 1 (136). The 22 recorded walks of tracking_table.txt from start frames 0,
+    # 7 and 15: at 4, 64 of 66 runs without a fall either way, pushes 128 of 132 survived
+    # (124), the starts' MPJPE medians 3.6-4.7 cm (3.5-4.7); at 2, pushes 124 and MPJPE 3.9-6.4
+    # cm, the capture point further off (a median 8.4 against 5.2 cm on half of them).
+    # Also measured and not kept: the upper body's joints (neither a leg's, a toe's nor the
+    # root's) weighted 5 and 0.3 times w_joint, generated walks 141 and 134 falls in 20 s (136),
+    # 0.3: 414 in 60 s (422).
+    com_feedback_limit: float = 4.0
     angmom_kd: float = 5.0
     w_angmom: float = 0.183326
     # Stance contacts: acceleration that cancels slip. Stiffer (December 22, with the noslip
@@ -248,6 +265,9 @@ class BalanceConfig:
             raise ValueError(f"friction must be positive, got {self.friction}")
         if self.max_contacts < 1:
             raise ValueError(f"max_contacts must be at least 1, got {self.max_contacts}")
+        if not self.com_feedback_limit > 0:      # inf allowed: unlimited
+            raise ValueError(f"com_feedback_limit must be positive (m/s^2; inf: no limit), "
+                             f"got {self.com_feedback_limit}")
         if not 0 < self.follow_rate <= 1:
             raise ValueError(f"follow_rate must be in (0, 1], got {self.follow_rate}")
 
@@ -481,6 +501,19 @@ def step_offset(com_err, com_vel_err, stance_err, omega: float, t_land: float,
     return off * (limit / n) if n > limit else off
 
 
+def com_feedback(com_err, com_vel_err, kp: float, kd: float, limit: float = math.inf
+                 ) -> np.ndarray:
+    """(3,) centre-of-mass feedback acceleration ``kp e + kd e'`` (m/s^2), its floor-plane part
+    scaled down to at most ``limit`` in length (the vertical part is never held: the floor
+    pushes up as hard as it must). com_err, com_vel_err: (3,) reference minus walker, m and
+    m/s, z up."""
+    fb = kp * np.asarray(com_err, float) + kd * np.asarray(com_vel_err, float)
+    n = math.hypot(fb[0], fb[1])
+    if n > limit:
+        fb[:2] *= limit / n
+    return fb
+
+
 def lipm_omega(com_height: float, gravity: float = 9.81, min_height: float = 0.3) -> float:
     """The linear inverted pendulum's natural frequency ``sqrt(g / h)`` (1/s) for a centre of
     mass ``com_height`` m above the feet, the height held at least ``min_height`` (a crouching
@@ -684,7 +717,8 @@ class BalanceController:
             self._foot_rows(rows, data, ref, stance, com, com_vel, omega)
         # Centre of mass: m a_com = sum f + m g (Newton, exact); horizontally weighted up by
         # com_horizontal (see BalanceConfig).
-        a_com = ref.com_acc + cfg.com_kp * (ref.com - com) + cfg.com_kd * (ref.com_vel - com_vel)
+        a_com = ref.com_acc + com_feedback(ref.com - com, ref.com_vel - com_vel, cfg.com_kp,
+                                           cfg.com_kd, cfg.com_feedback_limit)
         w_com = cfg.w_com * np.array([cfg.com_horizontal, cfg.com_horizontal, 1.0])
         rows.add(w_com, None, a_com - m.opt.gravity, lam=Fsum / self.mass)
         # Angular momentum about the centre of mass, damped towards zero.

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from physics.balance import (BalanceConfig, BalanceController, BalanceStats, Rows,
-                             capture_point_error, lipm_omega, pyramid_basis, pyramid_basis_batch,
-                             step_offset)
+                             capture_point_error, com_feedback, lipm_omega, pyramid_basis,
+                             pyramid_basis_batch, step_offset)
 from physics.mjcf import build_humanoid, load_humanoid
 from physics.qp import CondensedQP, condense, reduced_objective
 from physics.reference import LandingPredictor, MotionReference, StreamReference
@@ -250,6 +250,21 @@ def test_capture_point_error_is_position_plus_velocity_over_the_pendulum_frequen
     np.testing.assert_allclose(capture_point_error(z, fast, z, z, 3.3), [0.0, 0.1])
     # The reference's own motion is subtracted: moving as the reference moves is no error.
     np.testing.assert_allclose(capture_point_error(ahead, fast, ahead, fast, 3.3), [0.0, 0.0])
+
+
+def test_centre_of_mass_feedback_is_pd_held_to_its_limit_in_the_floor_plane_only():
+    # Small errors: plain PD, whatever the limit.
+    np.testing.assert_allclose(com_feedback([0.01, 0.0, 0.02], [0.0, 0.1, 0.0], 5.0, 14.0, 4.0),
+                               [0.05, 1.4, 0.1])
+    # A walker 10 cm behind and 0.5 m/s slow asks for 7.5 m/s^2 forward: held to 4, in the same
+    # direction, while the vertical part (what the floor must push) is left as it is.
+    fb = com_feedback([0.1, 0.0, 0.05], [0.5, 0.0, 0.1], 5.0, 14.0, 4.0)
+    np.testing.assert_allclose(fb, [4.0, 0.0, 0.25 + 1.4])
+    diagonal = com_feedback([0.0, 0.0, 0.0], [1.0, 1.0, 0.0], 0.0, 10.0, 4.0)
+    np.testing.assert_allclose(diagonal[:2], [4.0 / math.sqrt(2)] * 2)
+    # Unlimited: the PD term whole.
+    np.testing.assert_allclose(com_feedback([0.1, 0.0, 0.0], [0.5, 0.0, 0.0], 5.0, 14.0),
+                               [7.5, 0.0, 0.0])
 
 
 def test_pendulum_frequency_holds_the_height_at_its_floor():
@@ -544,6 +559,10 @@ def test_balance_config_refuses_bad_values():
         BalanceConfig(control_hz=0.0)
     with pytest.raises(ValueError, match="pyramid"):
         BalanceConfig(sides=2)
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ValueError, match="com_feedback_limit"):
+            BalanceConfig(com_feedback_limit=bad)
+    assert BalanceConfig(com_feedback_limit=math.inf).com_feedback_limit == math.inf
 
 
 # --------------------------------------------------------------------------------------------

@@ -17,7 +17,16 @@ applies the shift to the pelvis and keeps the feet where they were by leg invers
 
 Angular momentum is left out: the balance QP damps it rather than tracking it, and the
 reference's own rate of angular momentum, differentiated twice from capture, is the roughest
-signal it has.
+signal it has. It is where the generated walks that fall differ most, though (December 22,
+measured on the repaired references): the centre of pressure that also supplies the rate of
+angular momentum about the centre of mass, p + (-L'_y, L'_x) / (m (g + c''_z)), lies outside the
+touching soles by a mean 6.1 cm (95th percentile 12) at valence 4, arousal 0, 14.8 (40) at
+valence 4, arousal 4 turning right and 9-14 cm in the generated runs, against 0.4-2.2 cm in
+recorded walks and 0.4 in the default generated walk, where this module's pendulum centre of
+pressure lies within 0.0-2.5 cm of the soles in all of them. Re-planning on that centre of
+pressure instead (the rate smoothed by a Gaussian of one frame) made the 26 generated walks of
+bench_balance.py --generated fall more, 151 times in 20 s against 123, and OSQP stopped at its
+iteration limit on 2 of 7 walks checked, leaving them unshifted; not kept.
 """
 from __future__ import annotations
 

@@ -54,7 +54,9 @@ servo gains that hold a plan between solves (a lower rate holds each plan longer
 prints one balance row per rate side by side (``--hz 100,50/200/30``: the default against the
 faster setting the balance issue measured); the tables use the first. ``--foot-lock`` turns on
 the foot-lock reference repair (``RepairConfig.foot_lock``) for the tables, ``--pose-smoothing
-SECONDS`` the pose smoothing of whole takes (``RepairConfig.pose_smoothing_s``).
+SECONDS`` the pose smoothing of whole takes (``RepairConfig.pose_smoothing_s``). ``--set
+NAME=VALUE[,...]`` overrides BalanceConfig fields in every balance run (``--set
+com_feedback_limit=6``), as ``bench_balance_settings.py --set`` does for its comparisons.
 
 Without ``--take`` a procedural walk on the synthetic skeleton is used (no ../shared needed).
 BLAS is held to one thread, as the controller itself does. Other processes on the machine move
@@ -67,7 +69,7 @@ import argparse
 import math
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -105,6 +107,33 @@ def parse_rate(text: str) -> dict:
     out = {"control_hz": parts[0]}
     if len(parts) == 3:
         out.update(servo_kp=parts[1], servo_kd=parts[2])
+    return out
+
+
+def settable(cls) -> dict[str, type]:
+    """The numeric and on/off fields of a config dataclass, by name."""
+    defaults = cls()
+    return {f.name: type(getattr(defaults, f.name)) for f in fields(cls)
+            if type(getattr(defaults, f.name)) in (float, bool)}
+
+
+def parse_setting(text: str) -> dict:
+    """``a=1,b=0.3`` as BalanceConfig / RepairConfig keywords; ValueError for unknown names,
+    fields that are neither numbers (rates, gains, weights) nor switches, or bad values."""
+    known = {**settable(BalanceConfig), **settable(RepairConfig), "anchor_stance": bool}
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in known:
+            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a numeric or on/off "
+                             "BalanceConfig or RepairConfig field, or anchor_stance")
+        if known[name] is bool:
+            if value.strip() not in ("0", "1"):
+                raise ValueError(f"{item!r}: {name} is a switch, 0 or 1")
+            out[name] = value.strip() == "1"
+        else:
+            out[name] = float(value)
     return out
 
 
@@ -558,6 +587,9 @@ def main(argv=None) -> int:
     ap.add_argument("--hz", type=str, default=None,
                     help="balance control rate(s), comma-separated HZ or HZ/KP/KD (servo gains); "
                          "default: the config's")
+    ap.add_argument("--set", dest="setting", default="", metavar="NAME=VALUE[,...]",
+                    help="balance mode: BalanceConfig fields overridden beyond the defaults "
+                         "(numbers, or 0/1 for switches), e.g. com_feedback_limit=6")
     ap.add_argument("--mode", default="balance", choices=("pd", "assist", "balance"),
                     help="with --generated: the tracking mode (default balance)")
     ap.add_argument("--checkpoint", type=Path, default=None,
@@ -584,6 +616,19 @@ def main(argv=None) -> int:
         rates = [parse_rate(x) for x in args.hz.split(",")] if args.hz else [None]
     except ValueError:
         ap.error(f"--hz takes comma-separated HZ or HZ/KP/KD, got {args.hz!r}")
+    try:
+        setting = parse_setting(args.setting)
+    except ValueError as err:
+        ap.error(f"--set: {err}")
+    # The QP time limit is the tables' own (offline: none); the rest is bench_balance_settings'.
+    foreign = sorted(name for name in setting
+                     if name not in settable(BalanceConfig) or name == "solve_timeout_s")
+    if foreign:
+        ap.error(f"--set takes BalanceConfig fields other than solve_timeout_s here, not "
+                 f"{', '.join(foreign)} (RepairConfig and anchor_stance: "
+                 "bench_balance_settings.py)")
+    if setting:
+        rates = [{**(r or {}), **setting} for r in rates]
     if args.generated:
         run_generated(args.seconds, args.stream, rates[0], args.mode, args.checkpoint,
                       not args.unbounded_gains, variant)

@@ -23,53 +23,27 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_balance import mode_config, push_directions, pushed  # noqa: E402
+from bench_balance import (mode_config, parse_setting, push_directions, pushed,  # noqa: E402
+                           settable)
 
 from physics import metrics  # noqa: E402
-from physics.balance import BalanceConfig, limit_blas_threads  # noqa: E402
+from physics.balance import limit_blas_threads  # noqa: E402
 from physics.mjcf import build_humanoid, find_model, load_humanoid  # noqa: E402
 from physics.repair import RepairConfig  # noqa: E402
 from physics.tracking import Tracker  # noqa: E402
 from walknet.bvh import read_bvh  # noqa: E402
 
 
-def _settable(cls) -> dict[str, type]:
-    """The numeric and on/off fields of a config dataclass, by name."""
-    defaults = cls()
-    return {f.name: type(getattr(defaults, f.name)) for f in fields(cls)
-            if type(getattr(defaults, f.name)) in (float, bool)}
-
-
-def parse_setting(text: str) -> dict:
-    """``a=1,b=0.3`` as BalanceConfig / RepairConfig keywords; ValueError for unknown names,
-    fields that are neither numbers (rates, gains, weights) nor switches, or bad values."""
-    known = {**_settable(BalanceConfig), **_settable(RepairConfig), "anchor_stance": bool}
-    out = {}
-    for item in filter(None, text.split(",")):
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        if not sep or name not in known:
-            raise ValueError(f"{item!r}: expected NAME=VALUE with NAME a numeric or on/off "
-                             "BalanceConfig or RepairConfig field, or anchor_stance")
-        if known[name] is bool:
-            if value.strip() not in ("0", "1"):
-                raise ValueError(f"{item!r}: {name} is a switch, 0 or 1")
-            out[name] = value.strip() == "1"
-        else:
-            out[name] = float(value)
-    return out
-
-
 def tracker_config(setting: dict):
     """The offline balance-mode TrackerConfig of one ``parse_setting`` result."""
-    repair = {k: v for k, v in setting.items() if k in _settable(RepairConfig)}
+    repair = {k: v for k, v in setting.items() if k in settable(RepairConfig)}
     balance = {k: v for k, v in setting.items() if k not in repair and k != "anchor_stance"}
     cfg = mode_config("balance", balance, offline=True)
     cfg.anchor_stance = setting.get("anchor_stance")

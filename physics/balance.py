@@ -130,7 +130,9 @@ class BalanceConfig:
     # cm, the capture point further off (a median 8.4 against 5.2 cm on half of them).
     # Also measured and not kept: the upper body's joints (neither a leg's, a toe's nor the
     # root's) weighted 5 and 0.3 times w_joint, generated walks 141 and 134 falls in 20 s (136),
-    # 0.3: 414 in 60 s (422).
+    # 0.3: 414 in 60 s (422). The cost: fed live (tracking_table_live.txt), walk sad_001 falls
+    # at 3.4 s at 4 and at 3, not at 6 or unlimited. 6 (com_feedback_limit6.txt) gave the
+    # generated walks' gain back (418 falls in 60 s, 5 of 26 up against 6), so 4 stays.
     com_feedback_limit: float = 4.0
     angmom_kd: float = 5.0
     w_angmom: float = 0.183326

@@ -34,7 +34,9 @@ touching soles in the others; balance mode on a whole take only,
 ``MotionReference.support_check``), the balance controller's margin (``CP med`` and ``CP p95``:
 how far, cm, the walker's capture point was from the reference's over the solves, median and
 95th percentile; ``limit``: the share of swing-foot solves whose capture-point step reached
-``BalanceConfig.step_limit``; ``BalanceStats``), plus a push test
+``BalanceConfig.step_limit``; ``held``: the share of solves whose centre-of-mass feedback
+``BalanceConfig.com_feedback_limit`` held, and ``ask``, that feedback's median floor-plane
+demand before the limit, m/s^2; ``BalanceStats``), plus a push test
 (``--push N``: N newtons for 0.2 s on the pelvis from the side and from behind, 1 s into the
 take).
 
@@ -300,17 +302,23 @@ def table_row(result, tracker) -> dict:
 
 def balance_margin(tracker) -> dict:
     """The balance controller's margin (``BalanceStats``): ``cp_median_cm`` and ``cp_p95_cm``,
-    how far its capture point was from the reference's over the solves, and ``at_limit``, the
-    share of its swing-foot solves whose capture-point step reached ``step_limit``. NaN in the
+    how far its capture point was from the reference's over the solves; ``at_limit``, the
+    share of its swing-foot solves whose capture-point step reached ``step_limit``; ``held``,
+    the share of its solves whose centre-of-mass feedback ``com_feedback_limit`` held, and
+    ``ask``, that feedback's median floor-plane demand before the limit (m/s^2). NaN in the
     other modes."""
     stats = getattr(tracker.controller, "stats", None)
     cp = stats.capture_error_cm() if stats is not None else None
+    nan = float("nan")
     if cp is None:
-        return {"cp_median_cm": float("nan"), "cp_p95_cm": float("nan"),
-                "at_limit": float("nan")}
-    at_limit = stats.steps_at_limit_fraction
+        return {"cp_median_cm": nan, "cp_p95_cm": nan, "at_limit": nan, "held": nan,
+                "ask": nan}
+    d = stats.to_dict()
+    at_limit, held = d["steps_at_limit_fraction"], d["feedback_held_fraction"]
     return {"cp_median_cm": cp["median"], "cp_p95_cm": cp["p95"],
-            "at_limit": float("nan") if at_limit is None else at_limit}
+            "at_limit": nan if at_limit is None else at_limit,
+            "held": nan if held is None else held,
+            "ask": nan if d["com_demand_median"] is None else d["com_demand_median"]}
 
 
 def margin_ranking(rows: list[dict]) -> str:
@@ -378,8 +386,7 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
               f"{'MPJPE':>7s} "
               f"{'slide kin':>9s} {'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} "
               f"{'assist':>6s} {'RT x':>5s} {'path':>5s} {'follow':>6s} {'global':>7s} "
-              f"{'local':>6s} {'edge':>5s} {'CoP out':>7s} {'CP med':>6s} {'CP p95':>6s} "
-              f"{'limit':>5s}")
+              f"{'local':>6s} {'edge':>5s} {'CoP out':>7s} {MARGIN_HEADER}")
     print(header)
     rows = {mode: [] for mode in modes}
     pushes = {mode: [] for mode in modes}
@@ -417,8 +424,12 @@ def run_table(takes: list[Path], push: float, rate: dict | None = None,
         print("  " + summary_line(mode, rows[mode], pushes[mode]))
 
 
+MARGIN_HEADER = f"{'CP med':>6s} {'CP p95':>6s} {'limit':>5s} {'held':>5s} {'ask':>5s}"
+
+
 def _margin_columns(r: dict) -> str:
-    return (f"{r['cp_median_cm']:5.1f}c {r['cp_p95_cm']:5.1f}c {100 * r['at_limit']:4.0f}%")
+    return (f"{r['cp_median_cm']:5.1f}c {r['cp_p95_cm']:5.1f}c {100 * r['at_limit']:4.0f}%"
+            f" {100 * r['held']:4.0f}% {r['ask']:5.1f}")
 
 
 def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
@@ -455,7 +466,9 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
         line += (f"; capture point off the reference's by a median {np.nanmedian(cp):.1f} cm "
                  f"(95th percentiles' median "
                  f"{np.nanmedian([r['cp_p95_cm'] for r in rows]):.1f} cm), steps at the limit "
-                 f"in a median {100 * np.nanmedian([r['at_limit'] for r in rows]):.0f}%"
+                 f"in a median {100 * np.nanmedian([r['at_limit'] for r in rows]):.0f}%, the "
+                 f"centre of mass's feedback held in a median "
+                 f"{100 * np.nanmedian([r['held'] for r in rows]):.0f}% of solves"
                  + margin_ranking(rows))
     if pushes:
         line += f"; pushes survived {sum(pushes)}/{len(pushes)}"
@@ -523,8 +536,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"{'slide kin':>9s} "
           f"{'slide phys':>10s} {'ratio':>6s} {'pen':>5s} {'pen max':>7s} {'assist':>6s} "
           f"{'RT x':>5s} {'reseeds':>7s} {'path':>5s} {'follow':>6s} {'global':>7s} "
-          f"{'local':>6s} {'edge':>5s} {'CoP out':>7s} {'CP med':>6s} {'CP p95':>6s} "
-          f"{'limit':>5s}")
+          f"{'local':>6s} {'edge':>5s} {'CoP out':>7s} {MARGIN_HEADER}")
     totals = []
     for name, descs in generated_cases(seconds):
         gen.reset()
@@ -563,6 +575,8 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"of pressure outside the soles by a median "
           f"{np.nanmedian([r['cop_out_cm'] for r in totals]):.2f} cm; capture point off the "
           f"reference's by a median {np.nanmedian([r['cp_median_cm'] for r in totals]):.1f} cm"
+          f", the centre of mass's feedback held in a median "
+          f"{100 * np.nanmedian([r['held'] for r in totals]):.0f}% of solves"
           + margin_ranking(totals))
 
 

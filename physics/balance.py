@@ -295,6 +295,11 @@ class BalanceStats:
     capture_errors: list[float] = field(default_factory=list)
     steps: int = 0
     steps_at_limit: int = 0
+    # Per solve, the floor-plane length (m/s^2) of the centre of mass's feedback before
+    # BalanceConfig.com_feedback_limit holds it (com_demands), and that limit: how often, and
+    # how far, the walker asked for more than its feet were allowed to give.
+    com_demands: list[float] = field(default_factory=list)
+    com_limit: float = math.inf
 
     @property
     def mean_solve_ms(self) -> float:
@@ -318,12 +323,23 @@ class BalanceStats:
         before any)."""
         return self.steps_at_limit / self.steps if self.steps else None
 
+    @property
+    def feedback_held_fraction(self) -> float | None:
+        """The share of solves whose centre-of-mass feedback was held to the limit (None
+        before any)."""
+        if not self.com_demands:
+            return None
+        return float(np.mean(np.asarray(self.com_demands) > self.com_limit))
+
     def to_dict(self) -> dict:
         return {"solves": self.solves, "failures": self.failures, "timeouts": self.timeouts,
                 "mean_solve_ms": self.mean_solve_ms, "max_solve_ms": 1e3 * self.max_solve_time_s,
                 "mean_qp_ms": 1e3 * self.qp_time_s / max(self.solves, 1),
                 "last_error": self.last_error, "capture_error_cm": self.capture_error_cm(),
-                "steps_at_limit_fraction": self.steps_at_limit_fraction}
+                "steps_at_limit_fraction": self.steps_at_limit_fraction,
+                "feedback_held_fraction": self.feedback_held_fraction,
+                "com_demand_median": (float(np.median(self.com_demands))
+                                      if self.com_demands else None)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -510,10 +526,17 @@ def com_feedback(com_err, com_vel_err, kp: float, kd: float, limit: float = math
     pushes up as hard as it must). com_err, com_vel_err: (3,) reference minus walker, m and
     m/s, z up."""
     fb = kp * np.asarray(com_err, float) + kd * np.asarray(com_vel_err, float)
-    n = math.hypot(fb[0], fb[1])
+    return hold_floor_plane(fb, limit)
+
+
+def hold_floor_plane(acc, limit: float) -> np.ndarray:
+    """A copy of the (3,) acceleration ``acc`` with its floor-plane part (x, y) scaled down to
+    at most ``limit`` in length; z as it is."""
+    acc = np.array(acc, float)
+    n = math.hypot(acc[0], acc[1])
     if n > limit:
-        fb[:2] *= limit / n
-    return fb
+        acc[:2] *= limit / n
+    return acc
 
 
 def lipm_omega(com_height: float, gravity: float = 9.81, min_height: float = 0.3) -> float:
@@ -577,7 +600,7 @@ class BalanceController:
                     k = model.body_parentid[k]
                 if k == b:
                     self._foot_of[c] = f
-        self.stats = BalanceStats()
+        self.stats = BalanceStats(com_limit=self.config.com_feedback_limit)
         self.solve_times: list[float] = []     # seconds per solve, the whole step included
         self.qp = CondensedQP(cfg.solver, cfg.w_acc, cfg.w_force, cfg.solve_timeout_s)
         self._M = np.zeros((self.nv, self.nv))
@@ -719,8 +742,9 @@ class BalanceController:
             self._foot_rows(rows, data, ref, stance, com, com_vel, omega)
         # Centre of mass: m a_com = sum f + m g (Newton, exact); horizontally weighted up by
         # com_horizontal (see BalanceConfig).
-        a_com = ref.com_acc + com_feedback(ref.com - com, ref.com_vel - com_vel, cfg.com_kp,
-                                           cfg.com_kd, cfg.com_feedback_limit)
+        fb = com_feedback(ref.com - com, ref.com_vel - com_vel, cfg.com_kp, cfg.com_kd)
+        self.stats.com_demands.append(math.hypot(fb[0], fb[1]))
+        a_com = ref.com_acc + hold_floor_plane(fb, cfg.com_feedback_limit)
         w_com = cfg.w_com * np.array([cfg.com_horizontal, cfg.com_horizontal, 1.0])
         rows.add(w_com, None, a_com - m.opt.gravity, lam=Fsum / self.mass)
         # Angular momentum about the centre of mass, damped towards zero.

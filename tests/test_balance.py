@@ -283,6 +283,16 @@ def test_balance_stats_report_the_capture_error_and_steps_at_the_limit():
     assert d["capture_error_cm"]["max"] == pytest.approx(50.0)
     assert 3.0 < d["capture_error_cm"]["p95"] <= 50.0
     assert d["steps_at_limit_fraction"] == 0.25
+    assert d["feedback_held_fraction"] is None and d["com_demand_median"] is None
+
+
+def test_balance_stats_count_the_solves_whose_centre_of_mass_feedback_was_held():
+    st = BalanceStats(com_limit=4.0)
+    st.com_demands += [1.0, 3.9, 4.1, 9.0]
+    d = st.to_dict()
+    assert d["feedback_held_fraction"] == 0.5
+    assert d["com_demand_median"] == pytest.approx(4.0)
+    assert BalanceStats(com_demands=[9.0]).feedback_held_fraction == 0.0   # unlimited
 
 
 def test_swing_lift_raises_fast_and_skimming_feet_only():
@@ -921,6 +931,12 @@ def test_every_solve_records_the_capture_error_and_steps_count_against_their_lim
     st_tight = tracker.controller.stats
     assert st_tight.steps_at_limit >= 0.9 * st_tight.steps
     assert st.steps_at_limit < 0.5 * st.steps     # the default limit (0.8 m) cuts fewer short
+    # The centre of mass's feedback: one demand per solve, judged against the config's limit.
+    assert len(st.com_demands) == st.solves and st.com_limit == BalanceConfig().com_feedback_limit
+    assert st.feedback_held_fraction < 0.5
+    held = BalanceConfig(solve_timeout_s=10.0, com_feedback_limit=1e-6)
+    tracker, _ = _track(humanoid_xml, walk, "balance", 40, config=held)
+    assert tracker.controller.stats.feedback_held_fraction > 0.9
 
 
 def test_not_following_the_stance_pulls_the_walker_back_onto_its_path(humanoid_xml):

@@ -69,6 +69,9 @@ class BalanceConfig:
 
     # QP rate. 50 Hz with servo (200, 30) is 1.5x faster and as good on recorded walks, but on
     # the generated walks it falls far sooner (bench_balance.py --generated --hz 50/200/30).
+    # Re-measured December 23 (tracking_table_balance50.txt's top run): recorded walks 22 of 22,
+    # MPJPE 3.7 cm either way, 1.26x faster (5.4x real time against 4.3x); generated walks in
+    # 20 s 152 falls against 122.
     # Faster buys nothing: the 26 generated walks fell 187 times at 100 Hz, 190 at 150 and 187
     # at 300 (a solve every physics step).
     control_hz: float = 100.0

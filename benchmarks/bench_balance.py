@@ -308,17 +308,12 @@ def balance_margin(tracker) -> dict:
     ``ask``, that feedback's median floor-plane demand before the limit (m/s^2). NaN in the
     other modes."""
     stats = getattr(tracker.controller, "stats", None)
-    cp = stats.capture_error_cm() if stats is not None else None
-    nan = float("nan")
-    if cp is None:
-        return {"cp_median_cm": nan, "cp_p95_cm": nan, "at_limit": nan, "held": nan,
-                "ask": nan}
-    d = stats.to_dict()
-    at_limit, held = d["steps_at_limit_fraction"], d["feedback_held_fraction"]
-    return {"cp_median_cm": cp["median"], "cp_p95_cm": cp["p95"],
-            "at_limit": nan if at_limit is None else at_limit,
-            "held": nan if held is None else held,
-            "ask": nan if d["com_demand_median"] is None else d["com_demand_median"]}
+    d = stats.to_dict() if stats is not None else {}
+    cp = d.get("capture_error_cm") or {"median": None, "p95": None}
+    values = {"cp_median_cm": cp["median"], "cp_p95_cm": cp["p95"],
+              "at_limit": d.get("steps_at_limit_fraction"),
+              "held": d.get("feedback_held_fraction"), "ask": d.get("com_demand_median")}
+    return {k: float("nan") if v is None else v for k, v in values.items()}
 
 
 def margin_ranking(rows: list[dict]) -> str:

@@ -668,12 +668,13 @@ def main(argv=None) -> int:
         control_hz = tracker.controller.controller.config.control_hz
         print(f"\nbalance at {control_hz:g} Hz reaches {result.realtime_factor:.1f}x real time "
               f"({'meets' if result.realtime_factor >= AIM else 'misses'} the {AIM:g}x aim)")
-        times = np.array(tracker.controller.controller.solve_times)
-        per_s = len(times) / max(result.duration_s, 1e-9)
-        print(f"QP solves: {len(times)} ({per_s:.0f} per simulated s), mean "
-              f"{1e3 * times.mean():.2f} ms, p95 {1e3 * np.percentile(times, 95):.2f} ms, "
-              f"max {1e3 * times.max():.2f} ms, "
-              f"{100 * times.sum() / max(result.wall_s, 1e-9):.0f}% of the run; "
+        solves = tracker.controller.controller.solve_times
+        times = solves.values()
+        per_s = solves.count / max(result.duration_s, 1e-9)
+        print(f"QP solves: {solves.count} ({per_s:.0f} per simulated s), mean "
+              f"{st.mean_solve_ms:.2f} ms, p95 {1e3 * np.percentile(times, 95):.2f} ms, "
+              f"max {1e3 * solves.max:.2f} ms, "
+              f"{100 * st.solve_time_s / max(result.wall_s, 1e-9):.0f}% of the run; "
               f"{st.failures} failures")
         print(time_budget(result, tracker))
 

@@ -54,6 +54,7 @@ import numpy as np
 from physics.qp import CondensedQP, QPResult
 from physics.reference import MotionReference, ReferenceState, StreamReference
 from physics.repair import RepairConfig, foot_bodies, leg_dofs, planted_feet, swing_lift
+from physics.records import Samples
 
 log = logging.getLogger(__name__)
 
@@ -290,19 +291,24 @@ class BalanceStats:
     qp_time_s: float = 0.0
     max_solve_time_s: float = 0.0
     last_error: str = ""
-    contacts: list[int] = field(default_factory=list)
+    # Solves that had floor contacts to solve for (without, there is no program).
+    contact_solves: int = 0
     # The balance margin: per solve, how far (m, floor plane) the walker's capture point is from
-    # the reference's (capture_point_error); and of the swing-foot solves (steps), how many
+    # the reference's (capture_errors); and of the swing-foot solves (steps), how many
     # asked for a capture-point step at BalanceConfig.step_limit (steps_at_limit): an error that
     # one step cannot take up.
-    capture_errors: list[float] = field(default_factory=list)
+    capture_errors: Samples = field(default_factory=Samples)
     steps: int = 0
     steps_at_limit: int = 0
     # Per solve, the floor-plane length (m/s^2) of the centre of mass's feedback before
     # BalanceConfig.com_feedback_limit holds it (com_demands), and that limit: how often, and
-    # how far, the walker asked for more than its feet were allowed to give.
-    com_demands: list[float] = field(default_factory=list)
+    # how far, the walker asked for more than its feet were allowed to give. Both records are
+    # bounded (physics.records): a viewer left running keeps its memory.
     com_limit: float = math.inf
+    com_demands: Samples = field(init=False)
+
+    def __post_init__(self):
+        self.com_demands = Samples(above=self.com_limit)
 
     @property
     def mean_solve_ms(self) -> float:
@@ -316,9 +322,9 @@ class BalanceStats:
         falling."""
         if not self.capture_errors:
             return None
-        e = 100.0 * np.asarray(self.capture_errors)
+        e = 100.0 * self.capture_errors.values()
         return {"median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
-                "max": float(e.max())}
+                "max": 100.0 * self.capture_errors.max}
 
     @property
     def steps_at_limit_fraction(self) -> float | None:
@@ -330,9 +336,7 @@ class BalanceStats:
     def feedback_held_fraction(self) -> float | None:
         """The share of solves whose centre-of-mass feedback was held to the limit (None
         before any)."""
-        if not self.com_demands:
-            return None
-        return float(np.mean(np.asarray(self.com_demands) > self.com_limit))
+        return self.com_demands.exceed_fraction()
 
     def to_dict(self) -> dict:
         return {"solves": self.solves, "failures": self.failures, "timeouts": self.timeouts,
@@ -341,7 +345,7 @@ class BalanceStats:
                 "last_error": self.last_error, "capture_error_cm": self.capture_error_cm(),
                 "steps_at_limit_fraction": self.steps_at_limit_fraction,
                 "feedback_held_fraction": self.feedback_held_fraction,
-                "com_demand_median": (float(np.median(self.com_demands))
+                "com_demand_median": (float(np.median(self.com_demands.values()))
                                       if self.com_demands else None)}
 
 
@@ -604,7 +608,7 @@ class BalanceController:
                 if k == b:
                     self._foot_of[c] = f
         self.stats = BalanceStats(com_limit=self.config.com_feedback_limit)
-        self.solve_times: list[float] = []     # seconds per solve, the whole step included
+        self.solve_times = Samples()     # seconds per solve, the whole step included
         self.qp = CondensedQP(cfg.solver, cfg.w_acc, cfg.w_force, cfg.solve_timeout_s)
         self._M = np.zeros((self.nv, self.nv))
         self._e = np.zeros(self.nv)
@@ -718,7 +722,7 @@ class BalanceController:
         foot = self._foot_of[body]
         stance = self.stance_feet(ref, foot)
         self.last_stance = stance
-        self.stats.contacts.append(nc)
+        self.stats.contact_solves += nc > 0
         holds = (foot < 0) | stance[np.maximum(foot, 0)]      # contacts that support the body
 
         # Contact forces: per contact, the pyramid's edges B; G maps lam to generalised forces.

@@ -79,6 +79,7 @@ from physics.anchor import AnchorConfig, StanceAnchor
 from physics.frames import (motion_to_qpos, pose_to_qpos, qpos_to_motion, qpos_to_pose,
                            vec_from_mj)
 from physics.mjcf import ASSIST_DOFS, Humanoid, HumanoidConfig, build_humanoid, load_humanoid
+from physics.records import Recent
 from physics.repair import RepairConfig, SwingClearance, smooth_pose
 from walknet.bvh import Motion, Pose, Skeleton
 
@@ -142,6 +143,11 @@ class TrackerConfig:
                    falls; putting the foot down without AnchorConfig's 1 cm dead band: 42 of 66
                    and 294 falls.
     anchor:        the anchoring's :class:`~physics.anchor.AnchorConfig` (None: defaults).
+    history_frames: how many frames of per-frame records (the anchoring's and the controller's
+                   offsets, assist forces, swing lifts) and of falls the tracker keeps. None
+                   (default): all of them, as :meth:`Tracker.run`'s TrackResult needs; a number:
+                   the newest that many, for a live session left running for hours (the
+                   viewer keeps 300; :mod:`physics.records`). run() refuses a bounded tracker.
     swing_clearance: in the "pd" and "assist" modes, a target pose's swing foot moving faster
                    than RepairConfig.clear_speed keeps at least this many metres under its lowest
                    point (:class:`physics.repair.SwingClearance`: the leg lifts it by inverse
@@ -173,6 +179,7 @@ class TrackerConfig:
     repair: "RepairConfig | None" = None
     anchor_stance: bool | None = None
     anchor: AnchorConfig | None = None
+    history_frames: int | None = None
 
     def validated(self) -> "TrackerConfig":
         if self.mode not in CONTROLLERS:
@@ -200,6 +207,10 @@ class TrackerConfig:
         if self.anchor is not None and not isinstance(self.anchor, AnchorConfig):
             raise ValueError("TrackerConfig.anchor must be an AnchorConfig or None, got "
                              f"{type(self.anchor).__name__}")
+        h = self.history_frames
+        if h is not None and (isinstance(h, bool) or not isinstance(h, int) or h < 1):
+            raise ValueError("TrackerConfig.history_frames must be a positive integer or None, "
+                             f"got {h!r}")
         if self.substeps is not None and (int(self.substeps) != self.substeps or self.substeps < 1):
             raise ValueError("TrackerConfig.substeps must be a positive integer, "
                              f"got {self.substeps}")
@@ -534,16 +545,17 @@ class Tracker:
         self.mode = self.config.mode
         self.controller: Controller = CONTROLLERS[self.mode](self)
 
+        keep = self.config.history_frames
         self.falls = 0
-        self.fall_times: list[float] = []
-        self.fall_reasons: list[str] = []   # "path drift", "pose", "low root", "numerics"
+        self.fall_times = Recent(keep=keep)
+        self.fall_reasons = Recent(keep=keep)   # "path drift", "pose", "low root", "numerics"
         self.frame = 0
         self.time = 0.0
         self.wall_s = 0.0
         self.repair_s = 0.0     # of wall_s, the repairs of a whole reference
-        self.assist_forces: list[float] = []
-        self.assist_torques: list[float] = []
-        self.swing_lifts: list[float] = []
+        self.assist_forces = Recent(keep=keep)
+        self.assist_torques = Recent(keep=keep)
+        self.swing_lifts = Recent(keep=keep)
         self._clearance_repair: SwingClearance | None = None
         self._clearance = self._swing_clearance()
         self._assist_sum = np.zeros(2)
@@ -577,9 +589,9 @@ class Tracker:
         self._anchor = (StanceAnchor(self.model, self.layout.sole_geoms, self.config.anchor)
                         if anchoring else None)
         # Per reference frame, the anchoring's offsets: a whole Motion's at once (an array),
-        # a live stream's as its frames come (a list).
-        self._anchor_offsets: np.ndarray | list[np.ndarray] = []
-        self._follows: list[np.ndarray] = [np.zeros(3)]  # the controller's, frame by frame
+        # a live stream's as its frames come (a Recent: the newest history_frames).
+        self._anchor_offsets: np.ndarray | Recent = Recent(keep=keep)
+        self._follows = Recent([np.zeros(3)], keep=keep)  # the controller's, frame by frame
         if self._anchor is not None:
             if self._targets is not None:
                 t0 = time.perf_counter()
@@ -724,6 +736,10 @@ class Tracker:
         """Track until the reference ends or ``max_frames`` frames have been stepped."""
         from tqdm import tqdm
 
+        if self.config.history_frames is not None:
+            raise ValueError("run() returns every frame's records, and this tracker keeps only "
+                             f"the newest {self.config.history_frames} "
+                             "(TrackerConfig.history_frames): step() it instead")
         kin, sim = [self.first_pose], [self.data.qpos.copy()]
         total = max_frames
         if isinstance(self.reference, MotionReference):
@@ -835,8 +851,9 @@ class Tracker:
     @property
     def follow_offsets(self) -> np.ndarray:
         """(T, 3) metres the controller moved the reference frame by frame so far (MuJoCo's
-        world; zeros for a controller that does not follow the walker)."""
-        return np.array(self._follows)
+        world; zeros for a controller that does not follow the walker); with
+        TrackerConfig.history_frames, the newest that many."""
+        return np.array(list(self._follows))
 
     @property
     def anchored(self) -> bool:
@@ -844,16 +861,21 @@ class Tracker:
         return self._anchor is not None
 
     def _anchor_offset_at(self, index: int) -> np.ndarray:
-        return self._anchor_offsets[min(index, len(self._anchor_offsets) - 1)]
+        offsets = self._anchor_offsets
+        if isinstance(offsets, Recent):      # a live stream's, as its frames came
+            return offsets.at(min(index, offsets.total - 1))
+        return offsets[min(index, len(offsets) - 1)]
 
     @property
     def anchor_offsets(self) -> np.ndarray:
         """(T, 3) metres the stance anchoring added to each reference frame's root so far
-        (MuJoCo's world, z up; zeros when anchoring is off)."""
+        (MuJoCo's world, z up; zeros when anchoring is off); a live stream's with
+        TrackerConfig.history_frames: the newest that many."""
         if self._anchor is None:
             n = len(self._targets) if self._targets is not None else self._consumed
             return np.zeros((n, 3))
-        return np.asarray(self._anchor_offsets)
+        offsets = self._anchor_offsets
+        return np.array(list(offsets)) if isinstance(offsets, Recent) else np.asarray(offsets)
 
     def _check_pose(self, pose: Pose) -> None:
         if not (np.all(np.isfinite(pose.rotations)) and np.all(np.isfinite(pose.translations))):

@@ -276,7 +276,7 @@ def test_balance_stats_report_the_capture_error_and_steps_at_the_limit():
     st = BalanceStats()
     assert st.to_dict()["capture_error_cm"] is None
     assert st.to_dict()["steps_at_limit_fraction"] is None
-    st.capture_errors += [0.01, 0.02, 0.03, 0.50]
+    st.capture_errors.extend([0.01, 0.02, 0.03, 0.50])
     st.steps, st.steps_at_limit = 4, 1
     d = st.to_dict()
     assert d["capture_error_cm"]["median"] == pytest.approx(2.5)
@@ -288,11 +288,13 @@ def test_balance_stats_report_the_capture_error_and_steps_at_the_limit():
 
 def test_balance_stats_count_the_solves_whose_centre_of_mass_feedback_was_held():
     st = BalanceStats(com_limit=4.0)
-    st.com_demands += [1.0, 3.9, 4.1, 9.0]
+    st.com_demands.extend([1.0, 3.9, 4.1, 9.0])
     d = st.to_dict()
     assert d["feedback_held_fraction"] == 0.5
     assert d["com_demand_median"] == pytest.approx(4.0)
-    assert BalanceStats(com_demands=[9.0]).feedback_held_fraction == 0.0   # unlimited
+    unlimited = BalanceStats()
+    unlimited.com_demands.append(9.0)
+    assert unlimited.feedback_held_fraction == 0.0
 
 
 def test_swing_lift_raises_fast_and_skimming_feet_only():
@@ -922,8 +924,10 @@ def test_every_solve_records_the_capture_error_and_steps_count_against_their_lim
     tracker, _ = _track(humanoid_xml, walk, "balance", 40)
     st = tracker.controller.stats
     assert len(st.capture_errors) == st.solves
-    assert all(0.0 <= e < 1.0 for e in st.capture_errors)
-    assert min(st.capture_errors) < 0.01          # started on the reference's state
+    errors = st.capture_errors.values()
+    assert st.capture_errors.exact and len(errors) == st.solves
+    assert np.all((0.0 <= errors) & (errors < 1.0))
+    assert errors.min() < 0.01                    # started on the reference's state
     assert st.steps > 0                           # it swings its feet
     # A step limit of a tenth of a millimetre: nearly every capture-point step reaches it.
     tight = BalanceConfig(solve_timeout_s=10.0, step_limit=1e-4)
@@ -960,8 +964,7 @@ def test_solver_failures_fall_back_to_pd_with_a_warning_and_are_counted(humanoid
     st = tracker.controller.stats
     # Every solve with contacts to solve for (without, there is no program: the body is in the
     # air, here hopping on the PD fallback) failed, and on a time-out.
-    with_contacts = sum(n > 0 for n in st.contacts)
-    assert st.failures == with_contacts > 0 and st.timeouts == st.failures
+    assert st.failures == st.contact_solves > 0 and st.timeouts == st.failures
     assert "PD step instead" in caplog.text
     assert np.all(np.isfinite(tracker.data.qpos))
 

@@ -197,6 +197,40 @@ def test_another_mode_plugs_in_as_a_controller(model, walk):
         CONTROLLERS.pop("limp")
 
 
+def test_a_bounded_history_tracks_a_live_stream_as_the_full_one_does(model, walk):
+    class Stream:
+        skeleton, fps = walk.skeleton, 30.0
+
+        def __init__(self):
+            self.t = -1
+
+        def step(self):
+            self.t = min(self.t + 1, walk.num_frames - 1)
+            return walk.frame(self.t)
+
+    # Anchoring on, so the live anchor offsets are read back by frame from the bounded record.
+    runs = {}
+    for keep in (None, 5):
+        cfg = TrackerConfig(mode="assist", anchor_stance=True, history_frames=keep)
+        tracker = Tracker(model, Stream(), cfg)
+        poses = [tracker.step().translations.copy() for _ in range(60)]
+        runs[keep] = tracker, np.array(poses)
+    full, bounded = runs[None][0], runs[5][0]
+    np.testing.assert_array_equal(runs[None][1], runs[5][1])
+    np.testing.assert_array_equal(full.data.qpos, bounded.data.qpos)
+    assert len(full.assist_forces) == 60 and full.follow_offsets.shape == (61, 3)
+    for record in (bounded.assist_forces, bounded.swing_lifts, bounded._follows,
+                   bounded._anchor_offsets):
+        assert len(record) < 10 and record.total >= 60
+    np.testing.assert_array_equal(bounded.anchor_offsets, full.anchor_offsets[-len(
+        bounded.anchor_offsets):])
+    with pytest.raises(ValueError, match="history_frames"):
+        bounded.run()
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="history_frames"):
+            Tracker(model, walk, TrackerConfig(history_frames=bad))
+
+
 def test_bad_settings_and_references_are_refused(model, walk):
     with pytest.raises(ValueError, match="unknown tracking mode"):
         Tracker(model, walk, TrackerConfig(mode="dance"))

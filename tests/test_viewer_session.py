@@ -17,7 +17,8 @@ from apps.viewer.camera import project
 from apps.viewer.compose import ViewerFrame
 from apps.viewer.drivers import Timeline
 from apps.viewer.headless import Offscreen, run_headless
-from apps.viewer.session import PhysicsFactory, Session, crowd_spots, place_pose
+from apps.viewer.session import (HISTORY_FRAMES, PhysicsFactory, Session, crowd_spots,
+                                 place_pose)
 from apps.viewer.shapes import GeomReader
 from walknet.descriptor import Descriptor
 from walknet.generator import BatchGenerator, Generator
@@ -173,6 +174,8 @@ def test_physics_follows_its_toggles(checkpoint, physics):
     s.step()
     assert s.agents[0].tracker is tracker and tracker.mode == "assist"
     assert tracker.frame == frames + 1
+    # A session runs for hours: its trackers keep a bounded history (physics.records).
+    assert tracker.config.history_frames == HISTORY_FRAMES
 
 
 def test_the_balance_toggle_tracks_with_joint_torques_only_and_back(checkpoint, physics):

@@ -218,6 +218,9 @@ class SessionConfig:
 TrackerFactory = Callable[[Skeleton, object, str], object]
 
 
+HISTORY_FRAMES = 300     # per-frame records a live agent's tracker keeps (10 s at 30 fps)
+
+
 class PhysicsFactory:
     """Makes a physics Tracker per simulated agent, on one humanoid compiled once per session.
 
@@ -259,7 +262,9 @@ class PhysicsFactory:
     def __call__(self, skeleton: Skeleton, reference, mode: str):
         from physics.tracking import Tracker, TrackerConfig
 
-        return Tracker(self.humanoid(), reference, TrackerConfig(mode=mode))
+        # A live session runs for hours: its trackers keep 10 s of per-frame records.
+        return Tracker(self.humanoid(), reference,
+                       TrackerConfig(mode=mode, history_frames=HISTORY_FRAMES))
 
 
 class Session:

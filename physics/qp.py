@@ -24,8 +24,10 @@ Hessian and gradient come from the KKT solution's multipliers instead of the red
 """
 from __future__ import annotations
 
+import io
 import math
 import time
+from contextlib import nullcontext, redirect_stdout
 from dataclasses import dataclass
 
 import casadi as ca
@@ -170,9 +172,14 @@ class CondensedQP:
             elif self.solver == "qrqp":
                 opts["print_iter"] = False
                 opts["print_header"] = False
-            fn = ca.conic(f"balance_qp_{k}", self.solver,
-                          {"h": ca.Sparsity.dense(k, k), "a": ca.Sparsity(0, k)}, opts)
-            self._solvers[k] = _Buffers(fn, k)
+            # qpOASES prints its licence banner for every problem object it makes (the
+            # Function's and the buffer's), printLevel notwithstanding; casadi sends it through
+            # sys.stdout, so it is caught there instead of landing in the user's output.
+            quiet = redirect_stdout(io.StringIO()) if self.solver == "qpoases" else nullcontext()
+            with quiet:
+                fn = ca.conic(f"balance_qp_{k}", self.solver,
+                              {"h": ca.Sparsity.dense(k, k), "a": ca.Sparsity(0, k)}, opts)
+                self._solvers[k] = _Buffers(fn, k)
         return self._solvers[k]
 
     def reset(self) -> None:

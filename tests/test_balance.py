@@ -168,6 +168,15 @@ def test_condensed_qp_matches_a_direct_solve_of_the_full_program():
     assert np.all(res.lam >= -1e-9) and np.all(res.lam <= ub + 1e-9)
 
 
+def test_the_qpoases_licence_banner_stays_out_of_the_users_output(capfd):
+    A_a, A_l, b, E_a, E_l, e = _random_problem(seed=2)
+    res = CondensedQP("qpoases").solve(A_a, A_l, b, E_a, E_l, e, np.full(A_l.shape[1], 0.5))
+    assert res.ok, res.message
+    assert "qpOASES" not in capfd.readouterr().out
+    print("still printing")                       # the silencing ends with the construction
+    assert "still printing" in capfd.readouterr().out
+
+
 def test_condensed_qp_reports_failures_instead_of_raising():
     A_a, A_l, b, E_a, E_l, e = _random_problem(seed=3)
     qp = CondensedQP("daqp")

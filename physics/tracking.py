@@ -146,8 +146,9 @@ class TrackerConfig:
     history_frames: how many frames of per-frame records (the anchoring's and the controller's
                    offsets, assist forces, swing lifts) and of falls the tracker keeps. None
                    (default): all of them, as :meth:`Tracker.run`'s TrackResult needs; a number:
-                   the newest that many, for a live session left running for hours (the
-                   viewer keeps 300; :mod:`physics.records`). run() refuses a bounded tracker.
+                   at least the newest that many (fewer than twice as many: old ones go in
+                   chunks), for a live session left running for hours (the viewer keeps 300;
+                   :mod:`physics.records`). run() refuses a bounded tracker.
     swing_clearance: in the "pd" and "assist" modes, a target pose's swing foot moving faster
                    than RepairConfig.clear_speed keeps at least this many metres under its lowest
                    point (:class:`physics.repair.SwingClearance`: the leg lifts it by inverse
@@ -852,7 +853,7 @@ class Tracker:
     def follow_offsets(self) -> np.ndarray:
         """(T, 3) metres the controller moved the reference frame by frame so far (MuJoCo's
         world; zeros for a controller that does not follow the walker); with
-        TrackerConfig.history_frames, the newest that many."""
+        TrackerConfig.history_frames, only the newest (see there)."""
         return np.array(list(self._follows))
 
     @property
@@ -870,7 +871,7 @@ class Tracker:
     def anchor_offsets(self) -> np.ndarray:
         """(T, 3) metres the stance anchoring added to each reference frame's root so far
         (MuJoCo's world, z up; zeros when anchoring is off); a live stream's with
-        TrackerConfig.history_frames: the newest that many."""
+        TrackerConfig.history_frames: only the newest (see there)."""
         if self._anchor is None:
             n = len(self._targets) if self._targets is not None else self._consumed
             return np.zeros((n, 3))

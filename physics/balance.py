@@ -52,9 +52,9 @@ import mujoco
 import numpy as np
 
 from physics.qp import CondensedQP, QPResult
+from physics.records import Samples
 from physics.reference import MotionReference, ReferenceState, StreamReference
 from physics.repair import RepairConfig, foot_bodies, leg_dofs, planted_feet, swing_lift
-from physics.records import Samples
 
 log = logging.getLogger(__name__)
 

@@ -668,12 +668,11 @@ def main(argv=None) -> int:
         control_hz = tracker.controller.controller.config.control_hz
         print(f"\nbalance at {control_hz:g} Hz reaches {result.realtime_factor:.1f}x real time "
               f"({'meets' if result.realtime_factor >= AIM else 'misses'} the {AIM:g}x aim)")
-        solves = tracker.controller.controller.solve_times
-        times = solves.values()
-        per_s = solves.count / max(result.duration_s, 1e-9)
-        print(f"QP solves: {solves.count} ({per_s:.0f} per simulated s), mean "
-              f"{st.mean_solve_ms:.2f} ms, p95 {1e3 * np.percentile(times, 95):.2f} ms, "
-              f"max {1e3 * solves.max:.2f} ms, "
+        per_s = st.solves / max(result.duration_s, 1e-9)
+        print(f"QP solves: {st.solves} ({per_s:.0f} per simulated s), mean "
+              f"{st.mean_solve_ms:.2f} ms, "
+              f"p95 {1e3 * np.percentile(st.solve_times.values(), 95):.2f} ms, "
+              f"max {1e3 * st.max_solve_time_s:.2f} ms, "
               f"{100 * st.solve_time_s / max(result.wall_s, 1e-9):.0f}% of the run; "
               f"{st.failures} failures")
         print(time_budget(result, tracker))

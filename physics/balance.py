@@ -286,10 +286,11 @@ class BalanceStats:
     failures: int = 0
     timeouts: int = 0
     # Seconds in the control steps, and of them in the condensed QP (its KKT solve, reduction
-    # and solver call, physics.qp): the rest built the program's rows.
+    # and solver call, physics.qp): the rest built the program's rows; per solve, the whole
+    # step's seconds (solve_times).
     solve_time_s: float = 0.0
     qp_time_s: float = 0.0
-    max_solve_time_s: float = 0.0
+    solve_times: Samples = field(default_factory=Samples)
     last_error: str = ""
     # Solves that had floor contacts to solve for (without, there is no program).
     contact_solves: int = 0
@@ -309,6 +310,10 @@ class BalanceStats:
 
     def __post_init__(self):
         self.com_demands = Samples(above=self.com_limit)
+
+    @property
+    def max_solve_time_s(self) -> float:
+        return self.solve_times.max if self.solve_times else 0.0
 
     @property
     def mean_solve_ms(self) -> float:
@@ -608,7 +613,6 @@ class BalanceController:
                 if k == b:
                     self._foot_of[c] = f
         self.stats = BalanceStats(com_limit=self.config.com_feedback_limit)
-        self.solve_times = Samples()     # seconds per solve, the whole step included
         self.qp = CondensedQP(cfg.solver, cfg.w_acc, cfg.w_force, cfg.solve_timeout_s)
         self._M = np.zeros((self.nv, self.nv))
         self._e = np.zeros(self.nv)
@@ -793,11 +797,10 @@ class BalanceController:
 
     def _record(self, res: QPResult, seconds: float, data: mujoco.MjData) -> None:
         st = self.stats
-        self.solve_times.append(seconds)
         st.solves += 1
         st.solve_time_s += seconds
         st.qp_time_s += res.seconds
-        st.max_solve_time_s = max(st.max_solve_time_s, seconds)
+        st.solve_times.append(seconds)
         if not res.ok:
             st.failures += 1
             if res.message.startswith("time-out"):

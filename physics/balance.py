@@ -831,7 +831,7 @@ class BalanceController:
         cfg, m = self.config, self.model
         v = data.qvel
         xpos = data.xpos[self._feet]                       # (F, 3)
-        n_stance = int(stance.sum())
+        n_stance = int(np.count_nonzero(stance))
         if n_stance:
             self._stance_err = (xpos - ref.foot_pos)[stance].sum(axis=0) / n_stance
         lift = swing_lift(ref.sole_vel, ref.foot_clearance, self.repair)

@@ -70,13 +70,13 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (..., 4) scipy-order (x, y, z, w) quaternions (broadcasting);
     the rotation ``a * b`` applies b first, as scipy's ``Rotation`` product does."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
-    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
+    # Component by component, out_i = aw b_i + ax (+-b) + ay (+-b) + az (+-b) with b's
+    # components permuted: four products of whole (..., 4) arrays instead of sixteen of their
+    # columns (this runs on single frames of a live stream, where each numpy call's overhead
+    # is the cost), summed in the order the written-out formula sums them.
+    out = a[..., 3:] * b
+    for i, (perm, sign) in enumerate(_HAMILTON):
+        out += a[..., i:i + 1] * (b[..., perm] * sign)
     return out
 
 
@@ -86,11 +86,11 @@ def quat_conj(q: np.ndarray) -> np.ndarray:
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
-    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
-    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-    return out
+    # u x v over whole arrays with permuted components (as quat_mul, for single frames).
+    return u[..., _YZX] * v[..., _ZXY] - u[..., _ZXY] * v[..., _YZX]
+
+
+_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def quat_apply(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -102,7 +102,12 @@ def quat_apply(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 _CONJ = np.array([-1.0, -1.0, -1.0, 1.0])
+# Per component of a (x, y, z), the permutation of b's components it multiplies and their signs.
+_HAMILTON = ((np.array([3, 2, 1, 0]), np.array([1.0, -1.0, 1.0, -1.0])),
+             (np.array([2, 3, 0, 1]), np.array([1.0, 1.0, -1.0, -1.0])),
+             (np.array([1, 0, 3, 2]), np.array([-1.0, 1.0, 1.0, -1.0])))
 _UP_TO_Z_Q = UP_TO_Z.as_quat()
+_IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def body_root_world(layout: "HumanoidLayout", rotations: np.ndarray, translations: np.ndarray):
@@ -114,7 +119,7 @@ def body_root_world(layout: "HumanoidLayout", rotations: np.ndarray, translation
     tab = _table(layout)
     T = rotations.shape[0]
     pos = np.zeros((T, 3))
-    rot = np.tile([0.0, 0.0, 0.0, 1.0], (T, 1))
+    rot = _IDENTITY           # broadcast over the frames by the first product
     for j in tab.chain:
         pos = pos + quat_apply(rot, translations[:, j])
         rot = quat_mul(rot, rotations[:, j])
@@ -142,10 +147,11 @@ def motion_to_qpos(layout: "HumanoidLayout", rotations: np.ndarray,
     qpos[:, :3] = vec_to_mj(pos)
     qpos[:, 2] += height_offset
     qpos[:, 3:7] = to_wxyz(quat_mul(quat_mul(_UP_TO_Z_Q, rot), tab.root_frame))
-    for order, ks, joints in tab.groups:
-        # Hinge rotation = frame^-1 rest^-1 local frame, for all frames and bodies at once.
-        rel = quat_mul(quat_mul(tab.pre[ks], rotations[:, joints]), tab.post[ks])
-        angles = Rotation.from_quat(rel.reshape(-1, 4)).as_euler(order).reshape(T, len(ks), 3)
+    # Hinge rotation = frame^-1 rest^-1 local frame, for all frames and bodies at once.
+    rel = quat_mul(quat_mul(tab.pre, rotations[:, tab.joints]), tab.post)
+    for order, ks, _ in tab.groups:
+        angles = Rotation.from_quat(rel[:, ks].reshape(-1, 4)).as_euler(order).reshape(
+            T, len(ks), 3)
         if unwrap and T > 1:
             angles = np.unwrap(angles, axis=0)
         qpos[:, (7 + 3 * ks[:, None] + np.arange(3)).ravel()] = angles.reshape(T, -1)
@@ -228,6 +234,7 @@ class _Table:
         self.root_frame = np.asarray(layout.bodies[0].frame, float)
         self.root = sk.index(layout.root)
         self.chain = [sk.index(c) for c in layout.carriers] + [self.root]
+        self.joints = np.array([sk.index(b.joint) for b in bodies])   # per body, its joint
         self.groups = []
         for order in sorted({b.order for b in bodies}):
             ks = np.array([k for k, b in enumerate(bodies) if b.order == order])

@@ -365,7 +365,7 @@ class MotionReference:
         self._packed[:, sl] = seconds
 
     def at(self, time_s: float) -> ReferenceState:
-        f = float(np.clip(time_s, 0.0, self.duration)) * self.fps
+        f = min(max(float(time_s), 0.0), self.duration) * self.fps    # np.clip: 20 us
         k = min(int(f), len(self.qpos) - 2)
         u = f - k
         q = self.qpos[k].copy()
@@ -375,8 +375,9 @@ class MotionReference:
         (qvel, qacc, com, com_vel, com_acc, foot_pos, foot_vel, foot_acc, foot_angvel,
          foot_angacc, clearance, sole_vel, to_plant) = [row[sl].reshape(shape)
                                                         for sl, shape in self._slices]
-        quat = np.array([_slerp(self.foot_quat[k, i], self.foot_quat[k + 1, i], u)
-                         for i in range(len(self.feet))]).reshape(-1, 4)
+        quat = np.empty((len(self.feet), 4))
+        for i in range(len(self.feet)):
+            _slerp(self.foot_quat[k, i], self.foot_quat[k + 1, i], u, quat[i])
         return ReferenceState(q, qvel, qacc, com, com_vel, com_acc, foot_pos, foot_vel, foot_acc,
                               quat, foot_angvel, foot_angacc, clearance, sole_vel,
                               None if self.time_to_plant is None else to_plant)
@@ -393,13 +394,18 @@ def _gradient(f: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
-def _slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
-    """Spherical interpolation of unit quaternions (w, x, y, z), the short way round."""
-    if np.dot(q0, q1) < 0:
-        q1 = -q1
+def _slerp(q0: np.ndarray, q1: np.ndarray, u: float, out: np.ndarray | None = None
+           ) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (w, x, y, z), the short way round; into
+    ``out`` (4,) when given."""
     dv = np.zeros(3)
-    mujoco.mju_subQuat(dv, q1, q0)
-    out = q0.copy()
+    if q0 @ q1 < 0:
+        mujoco.mju_subQuat(dv, -q1, q0)
+    else:
+        mujoco.mju_subQuat(dv, q1, q0)
+    if out is None:
+        out = np.empty(4)
+    out[:] = q0
     mujoco.mju_quatIntegrate(out, dv, u)
     return out
 

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from physics import anthropometry as anth
-from physics.frames import motion_to_qpos, qpos_to_pose, vec_to_mj
+from physics.frames import motion_to_qpos, qpos_to_pose, quat_apply, quat_mul, vec_to_mj
 from physics.tracking import Tracker
 from physics.mjcf import (MODELS_DIR, HumanoidConfig, ModelBuildError, build_humanoid, find_model,
                           joint_ranges, load_humanoid, plan_humanoid)
@@ -344,3 +344,19 @@ def test_moda_in_the_wrong_unit_is_refused(shared_data):
     take = read_bvh(shared_data / "moda" / "AV_8Walk_Meredith_HVHA_Rep1.bvh", scale=0.01)
     with pytest.raises(ModelBuildError, match=re.escape("scale=0.0254")):
         plan_humanoid(take.skeleton, None, take)
+
+
+@pytest.mark.parametrize("shape_a, shape_b", [((4,), (5, 4)), ((3, 1, 4), (3, 2, 4)), ((4,), (4,))])
+def test_the_quaternion_products_are_scipys_under_broadcasting(shape_a, shape_b):
+    rng = np.random.default_rng(3)
+    a = Rotation.random(int(np.prod(shape_a[:-1])), random_state=rng).as_quat().reshape(shape_a)
+    b = Rotation.random(int(np.prod(shape_b[:-1])), random_state=rng).as_quat().reshape(shape_b)
+    v = rng.normal(size=shape_b[:-1] + (3,))
+    qa, qb = (np.array(x).reshape(-1, 4) for x in np.broadcast_arrays(a, b))
+    want = (Rotation.from_quat(qa) * Rotation.from_quat(qb)).as_quat()
+    # q and -q are one rotation: compare up to sign.
+    assert np.allclose(np.abs((quat_mul(a, b).reshape(-1, 4) * want).sum(axis=1)), 1.0,
+                       atol=1e-12)
+    vb = np.array(np.broadcast_to(v, np.broadcast_shapes(a.shape, b.shape)[:-1] + (3,)))
+    assert np.allclose(quat_apply(a, v).reshape(-1, 3), Rotation.from_quat(qa).apply(
+        vb.reshape(-1, 3)), atol=1e-12)

@@ -35,6 +35,11 @@ def register(subparsers) -> None:
     p.add_argument("--balance", action="store_true",
                    help="track with the balance controller: joint torques only, no assist "
                         "(physics/balance.py; the panel's balance toggle)")
+    p.add_argument("--lookahead", type=int, default=None, metavar="FRAMES",
+                   help="frames the generator runs ahead of a balance-tracked figure, so the "
+                        "controller sees landings coming (BalanceConfig.stream_lookahead; "
+                        "default 2, as walknet track --generate; 0: none, the figure on the "
+                        "newest frame)")
     p.add_argument("--no-ghost", action="store_true", help="hide the kinematic target")
     p.add_argument("--foot-lock", action="store_true",
                    help="start with the foot lock on (F toggles it: walknet.footlock)")
@@ -81,7 +86,8 @@ def build_session(args):
     from apps.cli import UserError
     from apps.viewer.controls import Controls
     from apps.viewer.drivers import Timeline
-    from apps.viewer.session import PhysicsFactory, Session
+    from apps.viewer.session import LOOKAHEAD, PhysicsFactory, Session
+    from physics.balance import MAX_STREAM_LOOKAHEAD
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
     from walknet.descriptor import Descriptor
     from walknet.generator import BatchGenerator, Generator
@@ -93,6 +99,10 @@ def build_session(args):
         raise UserError(f"--crowd must be at least 1, got {args.crowd}")
     if args.balance and args.pd:
         raise UserError("--balance and --pd are two tracking modes: pick one")
+    lookahead = LOOKAHEAD if args.lookahead is None else args.lookahead
+    if not 0 <= lookahead <= MAX_STREAM_LOOKAHEAD:
+        raise UserError(f"--lookahead must be 0 to {MAX_STREAM_LOOKAHEAD} frames, got "
+                        f"{lookahead}")
     checkpoint = Checkpoint.load(path)
     table = checkpoint.table
     timeline = Timeline.load(args.script, table) if args.script else None
@@ -105,7 +115,7 @@ def build_session(args):
     if not args.no_physics:
         # A humanoid shaped by the model's own neutral walk when no shipped MJCF matches.
         physics = PhysicsFactory(checkpoint.skeleton, lambda: Generator(
-            checkpoint, rng=args.seed + 10_000).generate(Descriptor(), 90))
+            checkpoint, rng=args.seed + 10_000).generate(Descriptor(), 90), lookahead=lookahead)
     return Session(source, controls, crowd_descriptors(args.crowd, table, args.seed),
                    tracker_factory=physics, timeline=timeline)
 

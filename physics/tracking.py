@@ -653,6 +653,13 @@ class Tracker:
         if hasattr(getattr(self, "controller", None), "kv"):
             self.controller.kv = kv.copy()
 
+    @property
+    def target_pose(self) -> Pose:
+        """The reference pose of the frame the figure is at, as the reference gave it (before
+        the floor placement and the stance anchoring): with a lookahead it lags the reference's
+        newest frame by that many frames (see :meth:`peek`)."""
+        return self._template
+
     def current_pose(self) -> Pose:
         """The simulated pose now (library convention, floor at y = 0)."""
         template = self._template

@@ -5,6 +5,7 @@ is drawn where the simulation has it, recordings have every frame, and crowds ar
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import imageio.v2 as imageio
 import numpy as np
@@ -17,8 +18,8 @@ from apps.viewer.camera import project
 from apps.viewer.compose import ViewerFrame
 from apps.viewer.drivers import Timeline
 from apps.viewer.headless import Offscreen, run_headless
-from apps.viewer.session import (HISTORY_FRAMES, PhysicsFactory, Session, crowd_spots,
-                                 place_pose)
+from apps.viewer.session import (HISTORY_FRAMES, LOOKAHEAD, PhysicsFactory, Session,
+                                 crowd_spots, place_pose)
 from apps.viewer.shapes import GeomReader
 from walknet.descriptor import Descriptor
 from walknet.generator import BatchGenerator, Generator
@@ -190,6 +191,51 @@ def test_the_balance_toggle_tracks_with_joint_torques_only_and_back(checkpoint, 
     s.controls.balance = False
     s.step()
     assert s.agents[0].tracker is not tracker and s.agents[0].tracker.mode == "assist"
+
+
+class RecordingStream(deque):
+    """An agent's stream that remembers every pose the session puts in."""
+
+    def __init__(self, maxlen):
+        super().__init__(maxlen=maxlen)
+        self.made = []
+
+    def append(self, pose):
+        self.made.append(pose)
+        super().append(pose)
+
+
+def balance_session(checkpoint, factory, frames):
+    s = session(checkpoint, physics=factory)
+    s.controls.balance = True
+    a = s.agents[0]
+    a.stream = RecordingStream(a.stream.maxlen)
+    for _ in range(frames):
+        s.step()
+    return a
+
+
+def test_a_balance_tracked_figure_sees_the_generator_two_frames_ahead(checkpoint, physics):
+    # The generator runs LOOKAHEAD frames ahead of the figure: once the stream has run that far
+    # (the figure holds its first pose meanwhile), the tracker simulates the pose made LOOKAHEAD
+    # frames ago, holds the newer ones ahead of it (the controller sees landings coming), and
+    # the ghost shown is the frame the figure is at.
+    a = balance_session(checkpoint, physics, 8)
+    made, tracker = a.stream.made, a.tracker
+    assert tracker.config.balance.stream_lookahead == LOOKAHEAD == 2
+    assert a.target is tracker.target_pose is made[-1 - LOOKAHEAD]
+    assert [pose for pose, _ in tracker._ahead] == made[-LOOKAHEAD:]
+
+
+def test_without_a_lookahead_the_balance_figure_is_on_the_newest_frame(checkpoint):
+    factory = PhysicsFactory(checkpoint.skeleton,
+                             lambda: Generator(checkpoint, rng=99).generate(Descriptor(), 60),
+                             lookahead=0)
+    a = balance_session(checkpoint, factory, 5)
+    assert a.tracker.config.balance.stream_lookahead == 0
+    assert a.target is a.tracker.target_pose is a.stream.made[-1]
+    with pytest.raises(ValueError, match="lookahead"):
+        PhysicsFactory(checkpoint.skeleton, lookahead=-1)
 
 
 def test_the_foot_lock_toggle_reaches_the_generator_and_keeps_the_walk_in_place(checkpoint):

@@ -5,7 +5,10 @@ A :class:`Session` holds N agents advanced together by one batched generator cal
 tracked by a physics :class:`physics.tracking.Tracker` (its character is then drawn from the
 MuJoCo model's own geoms, the kinematic target as a translucent ghost of bones) or shown
 kinematically (the same humanoid's geoms posed at the target, or bones where no humanoid exists). Agent 0 follows the :class:`~apps.viewer.controls.Controls`; a timeline or a path
-follower may set its descriptor instead; crowd agents keep their own descriptors.
+follower may set its descriptor instead; crowd agents keep their own descriptors. A tracker takes
+its agent's generated poses in order (``Agent.stream``); in the balance mode it runs
+:data:`LOOKAHEAD` frames behind the generator, so its controller sees landings coming, and the
+target drawn is the frame the figure is at.
 
 Coordinates: poses are the library's (metres, Y up); everything handed to the renderer is in the
 physics world (Z up), converted by :func:`physics.frames.vec_to_mj`, the one conversion the
@@ -167,15 +170,25 @@ class ModelPoser:
 
 
 class _Reference:
-    """The pose source a Tracker pulls from: it hands over the pose the batch made this frame."""
+    """The pose source a Tracker pulls from: the agent's generated poses in order, each handed
+    over once (``Agent.stream``). A tracker that looks ahead (the balance mode's
+    ``BalanceConfig.stream_lookahead``) asks for more frames than the batch has made yet when it
+    starts: it is handed the newest pose again until the stream has run that far ahead, so the
+    figure holds its first pose for that many frames and then lags the generator by them."""
 
     def __init__(self, agent: "Agent", skeleton: Skeleton, fps: float):
         self.agent = agent
         self.skeleton = skeleton
         self.fps = fps
+        self._last: Pose | None = None
 
     def step(self) -> Pose:
-        return self.agent.target
+        stream = self.agent.stream
+        if stream:
+            self._last = stream.popleft()
+        elif self._last is None:
+            self._last = self.agent.target
+        return self._last
 
 
 @dataclass
@@ -187,7 +200,9 @@ class Agent:
     descriptor: Descriptor
     tracker: object | None = None
     reader: GeomReader | None = None
-    target: Pose | None = None
+    target: Pose | None = None        # the kinematic pose shown: the one its tracker is at
+    # Placed poses generated for the agent and not yet taken by its tracker (_Reference).
+    stream: deque = field(default_factory=lambda: deque(maxlen=STREAM_FRAMES))
     sim: Pose | None = None
     follower: PathFollower | None = None
     trail: deque = field(default_factory=lambda: deque(maxlen=600))
@@ -219,6 +234,10 @@ TrackerFactory = Callable[[Skeleton, object, str], object]
 
 
 HISTORY_FRAMES = 300     # per-frame records a live agent's tracker keeps (10 s at 30 fps)
+# Frames the generator runs ahead of a balance-tracked figure (BalanceConfig.stream_lookahead),
+# as `walknet track --generate --balance` does: the controller then sees landings coming.
+LOOKAHEAD = 2
+STREAM_FRAMES = 8        # generated poses an agent keeps for its tracker (it takes one a frame)
 
 
 class PhysicsFactory:
@@ -231,8 +250,14 @@ class PhysicsFactory:
     """
 
     def __init__(self, skeleton: Skeleton, sample_walk: Callable[[], Motion] | None = None,
-                 models_dir: Path | None = None):
+                 models_dir: Path | None = None, lookahead: int = LOOKAHEAD):
+        from physics.balance import MAX_STREAM_LOOKAHEAD
+
+        if not (isinstance(lookahead, int) and 0 <= lookahead <= MAX_STREAM_LOOKAHEAD):
+            raise ValueError(f"lookahead must be 0 to {MAX_STREAM_LOOKAHEAD} frames, got "
+                             f"{lookahead!r}")
         self.skeleton = skeleton
+        self.lookahead = lookahead
         self.sample_walk = sample_walk
         self.models_dir = models_dir if models_dir is not None else MODELS_DIR
         self._humanoid = None
@@ -260,11 +285,14 @@ class PhysicsFactory:
         return self._humanoid
 
     def __call__(self, skeleton: Skeleton, reference, mode: str):
+        from physics.balance import BalanceConfig
         from physics.tracking import Tracker, TrackerConfig
 
         # A live session runs for hours: its trackers keep 10 s of per-frame records.
-        return Tracker(self.humanoid(), reference,
-                       TrackerConfig(mode=mode, history_frames=HISTORY_FRAMES))
+        config = TrackerConfig(mode=mode, history_frames=HISTORY_FRAMES)
+        if mode == "balance":
+            config.balance = BalanceConfig(stream_lookahead=self.lookahead)
+        return Tracker(self.humanoid(), reference, config)
 
 
 class Session:
@@ -335,6 +363,9 @@ class Session:
     def _start_physics(self, a: Agent) -> None:
         if a.target is None:
             return  # the tracker starts from a pose: wait for the first generated one
+        # It starts from the newest pose, not from those the agent made while kinematic.
+        while len(a.stream) > 1:
+            a.stream.popleft()
         try:
             a.tracker = self.tracker_factory(self.skeleton, _Reference(a, self.skeleton, self.fps),
                                              self.controls.tracking)
@@ -400,6 +431,7 @@ class Session:
         for a in self.agents:
             self._stop_physics(a)
             a.target = None
+            a.stream.clear()
             a.shown_world = None
             a.follower = None
             a.trail.clear()
@@ -453,10 +485,12 @@ class Session:
             poses = self.source.step(descriptors, clamp=True)
         for a, p in zip(self.agents, poses):
             a.target = place_pose(p, *a.spot)
+            a.stream.append(a.target)
         self._update_membership()
         t0 = time.perf_counter()
         for a in self.physical:
             a.sim = a.tracker.step()
+            a.target = a.tracker.target_pose    # the ghost where the figure is (a lookahead lags)
         ms = (time.perf_counter() - t0) * 1000.0
         self.watch.add("physics", ms)
         if self.physical:

@@ -194,17 +194,18 @@ def qpos_to_motion(layout: "HumanoidLayout", qpos: np.ndarray, rotations: np.nda
     p[:, 2] -= height_offset
     p_world = vec_from_mj(p)
     # The body root's local pose is relative to the carriers above it, taken from the template.
-    c_pos, c_rot = np.zeros((T, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (T, 1))
+    c_pos, c_rot = np.zeros((T, 3)), np.tile(_IDENTITY, (T, 1))
     for j in tab.chain[:-1]:
         c_pos = c_pos + quat_apply(c_rot, translations[:, j])
         c_rot = quat_mul(c_rot, rotations[:, j])
     rotations[:, tab.root] = quat_mul(quat_conj(c_rot), world)
     translations[:, tab.root] = quat_apply(quat_conj(c_rot), p_world - c_pos)
     angles = qpos[:, 7:].reshape(T, -1, 3)
-    for order, ks, joints in tab.groups:
-        hinge = Rotation.from_euler(order, angles[:, ks].reshape(-1, 3)).as_quat()
-        rotations[:, joints] = quat_mul(quat_mul(tab.rest_frame[ks], hinge.reshape(T, len(ks), 4)),
-                                        tab.frame_inv[ks])
+    hinge = np.empty((T, len(tab.joints), 4))
+    for order, ks, _ in tab.groups:
+        hinge[:, ks] = Rotation.from_euler(order, angles[:, ks].reshape(-1, 3)).as_quat().reshape(
+            T, len(ks), 4)
+    rotations[:, tab.joints] = quat_mul(quat_mul(tab.rest_frame, hinge), tab.frame_inv)
     return rotations, translations
 
 

@@ -240,6 +240,10 @@ class BalanceConfig:
     # take the walker strays up to 0.1-6 m from the input's (tracking_table.txt's follow
     # column). Landing the swing foot back towards the path by 0.03 or 0.2 of that error
     # per step measured worse: 49 and 24 of the 66 runs without a fall, 232 and 368 falls.
+    # Following the mean of the gaps each foot left when it last stood instead (a stride's
+    # follow, which cancels the alternating step-width error of a walker swaying from side to
+    # side, traced on the turning takes that fall): 608 of the 617 walking takes to their end
+    # without a fall against 613, MPJPE medians 6.7 cm against 5.8-5.9 (December 23; not kept).
     follow_stance: bool = True
     follow_rate: float = 1.0
     # A live stream's frames the controller takes ahead of the one simulated (Tracker.peek):

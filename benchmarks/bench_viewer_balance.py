@@ -10,8 +10,8 @@ each N of ``--lookahead`` in turn, for each sampling seed of ``--seeds`` (``walk
 stepped frame by frame without drawing: the generator's batch, the balance tracker and the
 session's bookkeeping, as the window runs them. Printed per run: the falls (each one a reset
 onto the target), the mean joint distance between the simulated character and the kinematic
-target it tracks (cm, the target as shown: the ghost lags the generator by the lookahead), the feet's
-sliding of both (cm/s, physics.metrics over the whole run), and physics milliseconds a frame.
+target it tracks (cm, the target as shown: the ghost lags the generator by the lookahead), the
+feet's sliding of both (cm/s, physics.metrics over the whole run), and physics milliseconds a frame.
 The distance is split in two: ``pose``, each frame's joints about its own root (the pose error),
 and ``path``, root to root (the walker's path error, which the balance mode lets grow: it follows
 its standing feet, BalanceConfig.follow_stance, while the ghost stays where the generator puts it).
@@ -30,7 +30,8 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-TIMELINES = [ROOT / "apps" / "viewer" / "demo.json", ROOT / "benchmarks" / "timelines" / "corners.json"]
+TIMELINES = [ROOT / "apps" / "viewer" / "demo.json",
+             ROOT / "benchmarks" / "timelines" / "corners.json"]
 
 
 def timeline_seconds(path: Path) -> float:
@@ -83,7 +84,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     values = [int(x) for x in args.lookahead.split(",")]
-    print(f"{'timeline':14s} {'seed':>4s} {'lookahead':>9s} {'falls':>5s} {'seconds':>7s} {'pose':>7s} {'path':>7s} "
+    print(f"{'timeline':14s} {'seed':>4s} {'lookahead':>9s} {'falls':>5s} {'seconds':>7s} "
+          f"{'pose':>7s} {'path':>7s} "
           f"{'slide target':>12s} {'slide sim':>9s} {'physics':>8s}")
     totals = {v: 0 for v in values}
     for path in args.timelines:

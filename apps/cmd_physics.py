@@ -106,6 +106,12 @@ def register(subparsers) -> None:
                    help="with --balance: frames the generator runs ahead of the figure so the "
                         "controller sees them coming (BalanceConfig.stream_lookahead; default 2, "
                         "0: none)")
+    g.add_argument("--whole", action="store_true",
+                   help="generate the whole walk first and track it as a take: the balance "
+                        "mode's whole-take repairs (planting, centre-of-mass re-planning) then "
+                        "apply, which a live stream cannot have (the 26 generated walks of "
+                        "benchmarks/bench_balance.py --generated: 122 falls against 207 fed "
+                        "live)")
     g.add_argument("--clamp", action="store_true",
                    help="clamp out-of-range descriptor values instead of refusing them")
     add_sampling_options(g)
@@ -196,6 +202,8 @@ def run_track(args) -> int:
         raise UserError("give either MOTION or --generate")
     if args.generate and args.seconds is None:
         raise UserError("--generate needs --seconds")
+    if args.whole and not args.generate:
+        raise UserError("--whole is how a generated walk is tracked: give --generate")
     if args.json is None and args.out is None:
         raise UserError("nothing to write: give --json and/or --out")
     if args.assist and args.balance:
@@ -223,10 +231,10 @@ def run_track(args) -> int:
                                                if args.pose_smoothing is None
                                                else args.pose_smoothing),
                            anchor_stance=False if args.no_anchor else None)
-    if args.balance and args.generate:
-        # A generator can run ahead of the figure (a viewer's per-frame target cannot).
+    if args.balance and args.generate and not args.whole:
+        # A generator can run ahead of the figure (it steps when the tracker asks).
         config.balance = BalanceConfig(stream_lookahead=args.lookahead)
-    source, reference, skeleton, shape = _reference(args)
+    source, reference, skeleton, shape, generator = _reference(args)
     model = _model(args, skeleton, shape)
     t0 = time.perf_counter()
     tracker = Tracker(model, reference, config)
@@ -242,8 +250,9 @@ def run_track(args) -> int:
         applied = tracker.controller.applied_repair
         doc["repair"] = None if applied is None else asdict(applied)
     if args.generate:
-        doc["generator"] = reference.generator.config.to_dict()
-        if args.balance:
+        doc["generator"] = generator.config.to_dict()
+        doc["generated"] = "whole walk" if args.whole else "live stream"
+        if args.balance and not args.whole:
             doc["stream_lookahead"] = args.lookahead
     if args.json is not None:
         tmp = args.json.with_name(args.json.name + ".tmp")
@@ -278,7 +287,8 @@ def model_name(model) -> str:
 
 
 def _reference(args):
-    """(source label, reference stream or Motion, skeleton, Motion to shape a new model)."""
+    """(source label, reference stream or Motion, skeleton, Motion to shape a new model, the
+    Generator or None)."""
     from apps.cli import UserError
     from walknet.bvh import read_bvh
 
@@ -290,7 +300,7 @@ def _reference(args):
         if motion.num_frames < 2:
             raise UserError(f"{args.motion} has {motion.num_frames} frame; tracking needs 2 "
                             "or more")
-        return str(args.motion), motion, motion.skeleton, motion
+        return str(args.motion), motion, motion.skeleton, motion, None
 
     from apps.cmd_model import generator_config, requested_descriptor
     from physics.tracking import GeneratorReference
@@ -303,8 +313,12 @@ def _reference(args):
     ck = Checkpoint.load(path)
     used = requested_descriptor(args, ck.table)
     gen = Generator(ck, rng=args.seed, config=generator_config(args))
+    if args.whole:
+        # One frame more than the tracked length: the last frame's velocity needs the next.
+        walk = gen.generate(used, int(round(args.seconds * gen.fps)) + 1)
+        return f"generator:{path}", walk, gen.skeleton, walk, gen
     # No shape yet: if no shipped model fits, _model walks a separate agent to shape one.
-    return f"generator:{path}", GeneratorReference(gen, used), gen.skeleton, None
+    return f"generator:{path}", GeneratorReference(gen, used), gen.skeleton, None, gen
 
 
 def _model(args, skeleton, shape):

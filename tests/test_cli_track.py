@@ -118,6 +118,13 @@ def test_track_a_live_generator(tmp_path, capsys):
     assert doc["repair"]["plant_feet"] is False and doc["repair"]["foot_lock"] is False
     # The generator runs two frames ahead of the figure, so the controller sees them coming.
     assert doc["stream_lookahead"] == 2 and doc["frames"] == 16
+    assert doc["generated"] == "live stream"
+    # Generated whole first, the walk is tracked as a take: the whole-take repairs apply.
+    doc = run_json(["--generate", "--whole", "--seconds", "0.5", "--checkpoint", str(ckpt),
+                    "--model", str(model), "--balance"], tmp_path, capsys)
+    assert doc["generated"] == "whole walk" and doc["frames"] == 16
+    assert doc["repair"]["plant_feet"] is True and doc["repair"]["com_shift"] is True
+    assert "stream_lookahead" not in doc and doc["generator"]["foot_lock"] is False
 
 
 @pytest.mark.parametrize("args, message", [
@@ -135,6 +142,7 @@ def test_track_a_live_generator(tmp_path, capsys):
     (["WALK", "--json", "x.json", "--balance", "--pose-smoothing", "-1"], "0 or more seconds"),
     (["--generate", "--seconds", "1", "--json", "x.json", "--lookahead", "-1"],
      "--lookahead must be"),
+    (["WALK", "--json", "x.json", "--whole"], "give --generate"),
 ])
 def test_track_refuses_bad_requests_in_one_line(take, tmp_path, capsys, args, message):
     args = [str(take) if a == "WALK" else str(tmp_path / a) if a.endswith((".json", ".xml", ".bvh"))

@@ -337,11 +337,12 @@ class MotionReference:
         planted = ((self.foot_clearance < repair.plant_height)
                    & (np.linalg.norm(self.sole_vel[..., :2], axis=-1) < repair.plant_speed))
         self._planted = planted
-        self.time_to_plant = np.zeros((T, F))
-        nxt = np.full(F, float(T - 1))
-        for t in range(T - 1, -1, -1):
-            nxt = np.where(planted[t], t, nxt)
-            self.time_to_plant[t] = (nxt - t) * dt
+        # The next planted frame at or after each one (the last frame where none is): a running
+        # minimum from the end, as a loop over the frames (a live stream's reference is rebuilt
+        # every frame, a whole take's five times) would find it.
+        frame = np.arange(T, dtype=float)[:, None]
+        nxt = np.minimum.accumulate(np.where(planted, frame, float(T - 1))[::-1], axis=0)[::-1]
+        self.time_to_plant = (nxt - frame) * dt
         # Everything :meth:`at` interpolates linearly, side by side in one array: one
         # interpolation per query instead of thirteen (queried a hundred times a second).
         parts = [self.qvel, self.qacc, self.com, self.com_vel, self.com_acc, self.foot_pos,

@@ -609,6 +609,14 @@ def test_motion_reference_interpolates_and_finds_the_feet(humanoid_xml):
     assert np.all(np.isfinite(mid.qvel)) and np.all(np.isfinite(mid.com))
     # A walk plants each foot at some point, and its stance feet stand on the floor.
     assert np.any(ref.time_to_plant == 0, axis=0).all()
+    # Each frame's time to plant is the time to that foot's next planted frame (the take's end
+    # where it plants no more).
+    T = len(qpos)
+    for f in range(len(feet)):
+        for t in range(T):
+            later = np.flatnonzero(ref._planted[t:, f])
+            want = (later[0] if len(later) else T - 1 - t) / walk.fps
+            assert ref.time_to_plant[t, f] == pytest.approx(want, abs=1e-12)
     assert ref.foot_clearance.min() > -0.02
     with pytest.raises(ValueError, match="NaN"):
         MotionReference(hum.model, qpos * np.nan, walk.fps, feet)

@@ -6,8 +6,8 @@
    mode, simulated seconds per wall second (best of ``--repeats``), and balance's ratio to PD's;
    the aim is 10x real time with the solver included. The "live" row is the balance mode fed
    the same take frame by frame, as a generator's stream (``physics.reference.StreamReference``:
-   no planting or centre-of-mass repair, a reference rebuilt each frame, and ``--lookahead``
-   frames taken ahead of the figure, none by default).
+   planted frame by frame, no centre-of-mass repair, a reference rebuilt each frame, and
+   ``--lookahead`` frames taken ahead of the figure, none by default).
 2. Inside balance mode: the QP solve time per control step (mean, 95th percentile, max), solves
    per simulated second, and the share of the run they take; and the time budget per simulated
    second (``time_budget``): the whole-take repair, the condensed QP itself, building its rows,

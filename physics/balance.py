@@ -942,7 +942,8 @@ class BalanceTracking:
     @property
     def applied_repair(self) -> RepairConfig | None:
         """The reference repair actually in use (a live stream turns the foot lock and the
-        planting off), None before the first frame."""
+        centre-of-mass re-planning off, and plants its frames one by one: physics/planting.py),
+        None before the first frame."""
         if self._stream is not None:
             return self._stream.repair
         return self.repair if self._reference is not None else None

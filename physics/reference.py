@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from physics.centroidal import SupportCheck, cop_shift, lipm_cop, sole_support, support_check
+from physics.planting import StreamPlanting
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_lock_offsets,
                             flatten_rotations, leg_dofs, lock_feet, plant_offsets, sole_boxes,
                             sole_face_corners, subtree_geoms, toe_bodies)
@@ -66,13 +67,14 @@ class MotionReference:
     pose_cache: a dict the caller keeps to reuse each pose's own kinematics (:meth:`_pose`)
     across references that share frames (qpos bytes -> its kinematics; the caller trims it);
     like: an earlier reference of the same model and feet whose model-derived tables (and
-    scratch MjData) this one shares. Both serve a live stream, which builds a reference per
+    scratch MjData) this one shares; lift False: frames already lifted out of the floor (a
+    planted stream's, :mod:`physics.planting`) are taken as they are. Both serve a live stream, which builds a reference per
     frame over a window of mostly the same frames.
     """
 
     def __init__(self, model: mujoco.MjModel, qpos: np.ndarray, fps: float, feet: list[int],
                  repair: RepairConfig | None = None, pose_cache: dict | None = None,
-                 like: "MotionReference | None" = None):
+                 like: "MotionReference | None" = None, lift: bool = True):
         qpos = np.asarray(qpos, dtype=float)
         if qpos.ndim != 2 or qpos.shape[1] != model.nq or len(qpos) < 2:
             raise ValueError(f"reference qpos must have shape (T >= 2, {model.nq}), got "
@@ -109,8 +111,9 @@ class MotionReference:
         self._kinematics(derive=False)
         # Repair: raise the body where the reference's feet dip below the floor (the physics
         # cannot follow them there); the lift is reported as ``floor_lift``.
-        self.floor_lift = floor_lift(self.foot_clearance,
-                                     np.linalg.norm(self.sole_vel[..., :2], axis=-1), fps, repair)
+        self.floor_lift = (floor_lift(self.foot_clearance,
+                                      np.linalg.norm(self.sole_vel[..., :2], axis=-1), fps,
+                                      repair) if lift else np.zeros(len(qpos)))
         if np.any(self.floor_lift > 0):
             self._raise(self.floor_lift)
         else:
@@ -296,6 +299,11 @@ class MotionReference:
         box_pos[:], box_mat[:] = d.geom_xpos[self._boxes], d.geom_xmat[self._boxes]
         return out
 
+    def clearance_of(self, q: np.ndarray) -> np.ndarray:
+        """(F,) metres each foot's lowest point is above the floor in the pose q (nq,)."""
+        a, b, _ = self._layout[5]
+        return self._pose(q)[a:b]
+
     def _raise(self, dz: np.ndarray) -> None:
         """``self.qpos`` raised by dz (T,) m, and its kinematics with it, without recomputing
         them: a vertical translation moves every point of the body by dz and turns nothing, and
@@ -470,25 +478,32 @@ class StreamReference:
     frames are kept and a :class:`MotionReference` over them and those ahead answers queries
     within the present frame (derivatives there are one-sided at its end when nothing is
     ahead). When feet will land is seen in the frames ahead, or else predicted from the
-    stream's earlier swings (:class:`LandingPredictor`; ``default_landing_s`` before any).
+    stream's earlier swings (:class:`LandingPredictor`; ``default_landing_s`` before any). With
+    ``repair.plant_feet`` its frames are planted one by one as the figure reaches them
+    (:class:`physics.planting.StreamPlanting`); the foot lock, the centre-of-mass re-planning and
+    the pose smoothing, which need more of the future, are off.
     """
 
     def __init__(self, model: mujoco.MjModel, fps: float, feet: list[int],
                  repair: RepairConfig | None = None, window: int = 6,
                  default_landing_s: float = 0.25):
         # The foot lock needs a stance's landing frame, which a short window may not hold; the
-        # planting repair fades in before a landing the stream has not shown yet, and re-solving
-        # its inverse kinematics over the window every frame cost 7 ms a frame (the balance
-        # tracker's real-time factor on the default checkpoint's walk fell from 6.0 to 2.5);
-        # the centre-of-mass re-planning needs the accelerations ahead of the newest frame, and
-        # the pose smoothing the frames after each one.
+        # centre-of-mass re-planning needs the accelerations ahead of the newest frame (run over
+        # the window every frame it took the generated walks' live falls from 207 to 196 at
+        # twice the cost), and the pose smoothing the frames after each one. The planting is
+        # done causally (physics/planting.py).
         repair = repair or RepairConfig()
         if repair.foot_lock:
             log.info("foot_lock is not applied to a live stream (no landing frame to lock to)")
-        if repair.foot_lock or repair.plant_feet or repair.com_shift or repair.pose_smoothing_s:
-            repair = dataclasses.replace(repair, foot_lock=False, plant_feet=False,
-                                         com_shift=False, pose_smoothing_s=0.0)
+        if repair.foot_lock or repair.com_shift or repair.pose_smoothing_s:
+            repair = dataclasses.replace(repair, foot_lock=False, com_shift=False,
+                                         pose_smoothing_s=0.0)
         self.model, self.fps, self.feet, self.repair = model, float(fps), feet, repair
+        # Each window's reference is built unplanted, then planted frame by frame.
+        self._window_repair = dataclasses.replace(repair, plant_feet=False)
+        self._planting = StreamPlanting(repair) if repair.plant_feet else None
+        self._raw: MotionReference | None = None
+        self._planted_poses: dict = {}
         self.window = int(window)
         self._frames: list[np.ndarray] = []
         self._t0 = 0.0
@@ -516,12 +531,21 @@ class StreamReference:
         self._t0 = time_s - (len(self._frames) - 2) / self.fps
         ahead = [np.asarray(q, dtype=float) for q in ahead]
         frames = np.array(self._frames + ahead)
-        self._ref = ref = MotionReference(self.model, frames, self.fps, self.feet, self.repair,
-                                          pose_cache=self._poses, like=self._ref)
+        now = len(self._frames) - 1
+        self._raw = ref = MotionReference(self.model, frames, self.fps, self.feet,
+                                          self._window_repair, pose_cache=self._poses,
+                                          like=self._raw)
+        if self._planting is not None:
+            planted = self._planting.plant(ref, frames, now)
+            ref = MotionReference(self.model, planted, self.fps, self.feet, self._window_repair,
+                                  pose_cache=self._planted_poses, like=ref, lift=False)
+            keep = {q.tobytes() for q in planted}
+            for key in [k for k in self._planted_poses if k not in keep]:
+                del self._planted_poses[key]
+        self._ref = ref
         # Each frame's landing times as predicted when it was the newest, so that they do not
         # change under the controller (a frame's planting is judged once, causally); a landing
         # within the frames ahead is known, not predicted.
-        now = len(self._frames) - 1
         if jump:
             self._to_plant = [self.landing.update(ref._planted[0])]
         predicted = self.landing.update(ref._planted[now])

@@ -675,8 +675,9 @@ def test_a_stream_tells_a_continuation_from_a_jump(humanoid_xml):
 
 
 def test_a_stream_reuses_each_frames_kinematics_and_answers_as_a_fresh_window(humanoid_xml):
+    # Without the planting (below) a stream's reference is the window's own.
     model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
-    stream = StreamReference(model, fps, feet)
+    stream = StreamReference(model, fps, feet, RepairConfig(plant_feet=False))
     for i in range(12):
         stream.push(i / fps, qpos[i], qpos[i + 1])
         window = qpos[max(0, i + 2 - stream.window):i + 2]
@@ -688,6 +689,38 @@ def test_a_stream_reuses_each_frames_kinematics_and_answers_as_a_fresh_window(hu
         np.testing.assert_allclose(stream.at(t).com, fresh.at(t - stream._t0).com, atol=1e-12)
     with pytest.raises(ValueError, match="same model"):
         MotionReference(load_humanoid(humanoid_xml).model, qpos[:4], fps, feet, like=stream._ref)
+
+
+def test_a_stream_plants_each_frame_once_as_the_figure_reaches_it(humanoid_xml):
+    model, feet, qpos, fps = walk_on(humanoid_xml, 3.0)
+    qpos = qpos.copy()
+    for b in feet:              # soles tilted 6 degrees: the planting turns them flat
+        qpos[:, model.jnt_qposadr[np.flatnonzero(model.jnt_bodyid == b)[0]]] += 0.1
+    ahead = 2
+    planted_stream = StreamReference(model, fps, feet)
+    plain = StreamReference(model, fps, feet, RepairConfig(plant_feet=False))
+    whole = MotionReference(model, qpos, fps, feet, RepairConfig(com_shift=False))
+    assert planted_stream.repair.plant_feet and not plain.repair.plant_feet
+    kept, tilt, lowest = {}, {"planted": [], "plain": []}, []
+    for i in range(len(qpos) - 1 - ahead):
+        for stream in (planted_stream, plain):
+            stream.push(i / fps, qpos[i], qpos[i + 1], list(qpos[i + 2:i + 2 + ahead]))
+        ref = planted_stream._ref
+        now = len(planted_stream._frames) - 1
+        # The present frame, once planted, stays as it was in every later window.
+        kept[qpos[i + 1].tobytes()] = ref.qpos[now].copy()
+        for j, q in enumerate(planted_stream._frames[:now]):
+            if q.tobytes() in kept:
+                np.testing.assert_array_equal(ref.qpos[j], kept[q.tobytes()])
+        for name, r in (("planted", ref), ("plain", plain._ref)):
+            standing = r._planted[now]
+            tilt[name] += list(np.degrees(np.arccos(r.sole_up[now][standing][:, 2])))
+        lowest += list(ref.foot_clearance[now] - whole.foot_clearance[i + 1])
+    assert len(planted_stream._planting) <= planted_stream.window
+    # Planted, the standing soles are flat as the whole take's planting makes them, and their
+    # lowest points as high as there.
+    assert np.median(tilt["planted"]) < 1.0 < 4.0 < np.median(tilt["plain"])
+    assert np.median(np.abs(lowest)) < 0.003
 
 
 def test_landings_are_predicted_from_the_streams_earlier_swings():
@@ -743,8 +776,9 @@ def test_stream_reference_answers_from_the_frames_it_was_given(humanoid_xml):
         stream.push(i / walk.fps, qpos[i], qpos[i + 1])
     state = stream.at(4.5 / walk.fps)
     assert state.time_to_plant.shape == (len(feet),)
-    # They look ahead of the stream: off for a live one.
-    assert not stream.repair.plant_feet
+    # The planting runs frame by frame (physics/planting.py); the repairs that look further
+    # ahead of the stream are off for a live one.
+    assert stream.repair.plant_feet
     looking = RepairConfig(com_shift=True, pose_smoothing_s=0.1)
     assert not StreamReference(hum.model, walk.fps, feet, looking).repair.com_shift
     assert StreamReference(hum.model, walk.fps, feet, looking).repair.pose_smoothing_s == 0.0
@@ -1030,9 +1064,10 @@ def test_a_live_stream_resets_a_fallen_walker_where_it_follows_it_once(humanoid_
 
 def test_a_stream_that_runs_ahead_is_differentiated_across_the_present_frame(humanoid_xml):
     model, feet, qpos, fps = walk_on(humanoid_xml, 2.0)
-    plain, ahead = StreamReference(model, fps, feet), StreamReference(model, fps, feet)
-    whole = MotionReference(model, qpos, fps, feet, RepairConfig(plant_feet=False,
-                                                                 com_shift=False))
+    unplanted = RepairConfig(plant_feet=False, com_shift=False)
+    plain, ahead = (StreamReference(model, fps, feet, unplanted),
+                    StreamReference(model, fps, feet, unplanted))
+    whole = MotionReference(model, qpos, fps, feet, unplanted)
     n = 3
     for i in range(20):
         plain.push(i / fps, qpos[i], qpos[i + 1])

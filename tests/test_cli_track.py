@@ -111,11 +111,12 @@ def test_track_a_live_generator(tmp_path, capsys):
     assert doc["mode"] == "assist" and doc["frames"] == 31
     assert doc["source"].startswith("generator:")
     assert doc["generator"]["foot_lock"] is True
-    # In balance mode a live stream gets no planting repair (it would need the future), and
-    # the report says so.
+    # In balance mode a live stream is planted frame by frame, but gets no foot lock nor
+    # centre-of-mass re-planning (they would need the future), and the report says so.
     doc = run_json(["--generate", "--seconds", "0.5", "--checkpoint", str(ckpt),
                     "--model", str(model), "--balance"], tmp_path, capsys)
-    assert doc["repair"]["plant_feet"] is False and doc["repair"]["foot_lock"] is False
+    assert doc["repair"]["plant_feet"] is True and doc["repair"]["foot_lock"] is False
+    assert doc["repair"]["com_shift"] is False
     # The generator runs two frames ahead of the figure, so the controller sees them coming.
     assert doc["stream_lookahead"] == 2 and doc["frames"] == 16
     assert doc["generated"] == "live stream"

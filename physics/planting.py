@@ -6,7 +6,7 @@ lowest point (one turn per stance), its toes turned flat, then the foot moved do
 the floor (faded in and out around the stance), each step by leg inverse kinematics. A live
 stream (:class:`physics.reference.StreamReference`) sees a window of a few frames; planting the
 whole window again every frame made the live balance mode three times as costly (502 ms per
-simulated second against 168 on a recorded walk; 314 this way). Here the same corrections are
+simulated second against 168 on a recorded walk; 296 this way). Here the same corrections are
 computed over the window
 as the stream gave it, and applied by inverse kinematics only to the present frame and those
 ahead of it; the present frame is then kept as planted, so that later windows reuse it as it

@@ -278,7 +278,9 @@ def flatten_rotations(sole_up: np.ndarray, planted: np.ndarray, fps: float,
     if n.ndim != 3 or n.shape[2] != 3 or pl.shape != n.shape[:2]:
         raise ValueError(f"sole_up must be (T, F, 3) and planted (T, F), got {n.shape} and "
                          f"{pl.shape}")
-    axis = np.cross(n, [0.0, 0.0, 1.0])
+    # n x (0, 0, 1), written out: np.cross costs more than the rest of the function on a live
+    # stream's few frames.
+    axis = np.stack([n[..., 1], -n[..., 0], np.zeros(n.shape[:-1])], axis=-1)
     sin = np.linalg.norm(axis, axis=-1)
     tilt = np.arctan2(sin, n[..., 2])
     turn = axis * (tilt / np.maximum(sin, 1e-12))[..., None]

@@ -43,11 +43,9 @@ class StreamPlanting:
     def __init__(self, repair: RepairConfig):
         self.repair = repair
         # The frame as pushed (bytes) -> (its planted qpos (nq,), its floor correction before
-        # the fade (F,)): the frames the figure has reached.
+        # the fade (F,)): the frames the figure has reached that are still in the window (a
+        # jump, which restarts the window, forgets them all).
         self._frozen: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-
-    def reset(self) -> None:
-        self._frozen.clear()
 
     def __len__(self) -> int:
         return len(self._frozen)

@@ -110,7 +110,7 @@ def register(subparsers) -> None:
                    help="generate the whole walk first and track it as a take: the balance "
                         "mode's whole-take repairs (planting, centre-of-mass re-planning) then "
                         "apply, which a live stream cannot have (the 26 generated walks of "
-                        "benchmarks/bench_balance.py --generated: 122 falls against 207 fed "
+                        "benchmarks/bench_balance.py --generated: 122 falls against 177 fed "
                         "live)")
     g.add_argument("--clamp", action="store_true",
                    help="clamp out-of-range descriptor values instead of refusing them")

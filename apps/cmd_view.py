@@ -87,7 +87,6 @@ def build_session(args):
     from apps.viewer.controls import Controls
     from apps.viewer.drivers import Timeline
     from apps.viewer.session import LOOKAHEAD, PhysicsFactory, Session
-    from physics.balance import MAX_STREAM_LOOKAHEAD
     from walknet.checkpoint import Checkpoint, default_checkpoint_path
     from walknet.descriptor import Descriptor
     from walknet.generator import BatchGenerator, Generator
@@ -99,10 +98,6 @@ def build_session(args):
         raise UserError(f"--crowd must be at least 1, got {args.crowd}")
     if args.balance and args.pd:
         raise UserError("--balance and --pd are two tracking modes: pick one")
-    lookahead = LOOKAHEAD if args.lookahead is None else args.lookahead
-    if not 0 <= lookahead <= MAX_STREAM_LOOKAHEAD:
-        raise UserError(f"--lookahead must be 0 to {MAX_STREAM_LOOKAHEAD} frames, got "
-                        f"{lookahead}")
     checkpoint = Checkpoint.load(path)
     table = checkpoint.table
     timeline = Timeline.load(args.script, table) if args.script else None
@@ -114,8 +109,12 @@ def build_session(args):
     physics = None
     if not args.no_physics:
         # A humanoid shaped by the model's own neutral walk when no shipped MJCF matches.
-        physics = PhysicsFactory(checkpoint.skeleton, lambda: Generator(
-            checkpoint, rng=args.seed + 10_000).generate(Descriptor(), 90), lookahead=lookahead)
+        try:
+            physics = PhysicsFactory(checkpoint.skeleton, lambda: Generator(
+                checkpoint, rng=args.seed + 10_000).generate(Descriptor(), 90),
+                lookahead=LOOKAHEAD if args.lookahead is None else args.lookahead)
+        except ValueError as e:
+            raise UserError(f"--lookahead: {e}") from None
     return Session(source, controls, crowd_descriptors(args.crowd, table, args.seed),
                    tracker_factory=physics, timeline=timeline)
 

@@ -76,9 +76,9 @@ class StreamPlanting:
             planted = raw._planted
             turn = (flatten_rotations(raw.sole_up, planted, fps, repair) if raw._flatten
                     else np.zeros((T, F, 3)))
-            arm = raw.foot_pos - raw.sole_point
+            arm = (raw.foot_pos - raw.sole_point)[new]
             sub = lock_feet(raw.model, q[new], raw.feet, raw._legs,
-                            (_turned(turn, arm) - arm)[new], repair, data=raw._data,
+                            _turned(turn[new], arm) - arm, repair, data=raw._data,
                             rotations=turn[new])
             if raw._toes and raw._flatten:
                 # The toes turn with their foot: their up axis once the sole is flat.

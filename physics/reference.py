@@ -67,9 +67,9 @@ class MotionReference:
     pose_cache: a dict the caller keeps to reuse each pose's own kinematics (:meth:`_pose`)
     across references that share frames (qpos bytes -> its kinematics; the caller trims it);
     like: an earlier reference of the same model and feet whose model-derived tables (and
-    scratch MjData) this one shares; lift False: frames already lifted out of the floor (a
-    planted stream's, :mod:`physics.planting`) are taken as they are. Both serve a live stream, which builds a reference per
-    frame over a window of mostly the same frames.
+    scratch MjData) this one shares. Both serve a live stream, which builds a reference per
+    frame over a window of mostly the same frames. lift False: frames already lifted out of the
+    floor (a planted stream's, :mod:`physics.planting`) are taken as they are.
     """
 
     def __init__(self, model: mujoco.MjModel, qpos: np.ndarray, fps: float, feet: list[int],
@@ -301,7 +301,7 @@ class MotionReference:
 
     def clearance_of(self, q: np.ndarray) -> np.ndarray:
         """(F,) metres each foot's lowest point is above the floor in the pose q (nq,)."""
-        a, b, _ = self._layout[5]
+        a, b, _ = self._layout[5]      # _pose's sixth part: each foot's lowest clearance
         return self._pose(q)[a:b]
 
     def _raise(self, dz: np.ndarray) -> None:

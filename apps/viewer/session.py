@@ -24,7 +24,7 @@ import logging
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
@@ -251,13 +251,12 @@ class PhysicsFactory:
 
     def __init__(self, skeleton: Skeleton, sample_walk: Callable[[], Motion] | None = None,
                  models_dir: Path | None = None, lookahead: int = LOOKAHEAD):
-        from physics.balance import MAX_STREAM_LOOKAHEAD
+        from physics.balance import BalanceConfig
 
-        if not (isinstance(lookahead, int) and 0 <= lookahead <= MAX_STREAM_LOOKAHEAD):
-            raise ValueError(f"lookahead must be 0 to {MAX_STREAM_LOOKAHEAD} frames, got "
-                             f"{lookahead!r}")
+        # Checked now, by the balance config itself: a tracker that fails to start later
+        # leaves the viewer kinematic, which would hide a bad setting.
+        self._balance = BalanceConfig(stream_lookahead=lookahead)
         self.skeleton = skeleton
-        self.lookahead = lookahead
         self.sample_walk = sample_walk
         self.models_dir = models_dir if models_dir is not None else MODELS_DIR
         self._humanoid = None
@@ -285,13 +284,12 @@ class PhysicsFactory:
         return self._humanoid
 
     def __call__(self, skeleton: Skeleton, reference, mode: str):
-        from physics.balance import BalanceConfig
         from physics.tracking import Tracker, TrackerConfig
 
         # A live session runs for hours: its trackers keep 10 s of per-frame records.
         config = TrackerConfig(mode=mode, history_frames=HISTORY_FRAMES)
         if mode == "balance":
-            config.balance = BalanceConfig(stream_lookahead=self.lookahead)
+            config.balance = replace(self._balance)
         return Tracker(self.humanoid(), reference, config)
 
 

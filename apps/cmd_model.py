@@ -15,7 +15,7 @@ _TRAIN_FLAGS = {  # option -> TrainConfig field, for the options a resumed run m
     "balance_affect": "balance_affect", "rollout_steps": "rollout_steps",
     "rollout_fraction": "rollout_fraction", "free_weight": "free_weight",
     "free_chains": "free_chains", "free_steps": "free_steps", "free_life": "free_life",
-    "free_margin": "free_margin",
+    "free_margin": "free_margin", "free_as_generated": "free_as_generated",
     "seed": "seed", "threads": "threads",
 }
 
@@ -26,7 +26,7 @@ TRAIN_DEFAULTS = {"epochs": 3000, "batch_size": 100, "learning_rate": 1e-3, "mom
                   "weight_decay": 2e-4, "cd_k": 1, "past_noise": 0.0, "affect_jitter": 0.0,
                   "balance_affect": 0.0, "rollout_steps": 0, "rollout_fraction": 0.5,
                   "free_weight": 0.0, "free_chains": 32, "free_steps": 6, "free_life": 300,
-                  "free_margin": 0.0,
+                  "free_margin": 0.0, "free_as_generated": False,
                   "seed": 0, "threads": 1}
 
 
@@ -84,6 +84,10 @@ def register(subparsers) -> None:
     p.add_argument("--free-margin", type=float, default=None,
                    help="widen the data's range of each feature by this fraction of it before "
                         f"the penalty applies (default {d.free_margin:g})")
+    p.add_argument("--free-as-generated", action="store_const", const=True, default=None,
+                   help="run those chains under the gains the generator gives their descriptors "
+                        "(gains bounded, coupling held, the generator's defaults) instead of the "
+                        "model's raw ones")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this checkpoint's weights (fine-tuning on the same data, "
                         "skeleton, features and labels) instead of random ones")

@@ -10,7 +10,7 @@ import torch
 
 from walknet.checkpoint import Checkpoint, CheckpointMismatch
 from walknet.descriptor import Descriptor
-from walknet.fcrbm import FCRBM, PARAMETER_NAMES
+from walknet.fcrbm import FCRBM, HELD_GAINS, PARAMETER_NAMES, GainBounds, generation_gains
 from walknet.freerun import Envelope, FreeChains, request_box_descriptors
 from walknet.train import TrainConfig, train
 
@@ -166,3 +166,72 @@ def test_fine_tuning_starts_from_the_checkpoint_and_records_it(tmp_path):
     with pytest.raises(CheckpointMismatch, match="architecture"):
         train(data, tmp_path / "x.safetensors", TrainConfig(epochs=1),
               tiny_model_config(data, n_hidden=12), progress=False, init=base)
+
+
+def test_generation_gains_hold_every_gain_and_the_coupling_as_the_generator_does():
+    data = synthetic_data()
+    model = FCRBM(tiny_model_config(data), torch.Generator().manual_seed(0))
+    table = data.table
+    affect = [table.valence_index, table.arousal_index]
+    inside = torch.from_numpy(Descriptor(valence=2.0, arousal=2.5).to_vector(table))
+    beyond = torch.from_numpy(Descriptor(valence=0.0, arousal=4.0).to_vector(table))
+    z = torch.stack([inside, beyond]).float()
+    raw = model.gains(z)
+    same, moved, held = generation_gains(model, z)
+    assert all(torch.equal(a, b) for a, b in zip(same, raw)) and not held
+    assert moved.tolist() == [0, 0]
+    # Bounds of the inside descriptor alone: every gain of every row becomes that row's.
+    bounds = GainBounds.of(model, z[:1])
+    bounded, moved, _ = generation_gains(model, z, bounds)
+    assert all(torch.equal(b[1], b[0]) for b in bounded) and moved[0] == 0 and moved[1] > 0
+    # The hold: the row beyond the labels' affect takes HELD_GAINS at valence 1, arousal 3 and
+    # keeps its own past gains; the row inside keeps all of its own.
+    gains, _, held = generation_gains(model, z, None, (affect, 1.0, 3.0))
+    clamped = z[1].clone()
+    clamped[affect] = torch.tensor([1.0, 3.0])
+    at_labels = model.gains(clamped[None])
+    assert held
+    for name in gains._fields:
+        got = getattr(gains, name)
+        assert torch.equal(got[0], getattr(raw, name)[0])
+        want = getattr(at_labels if name in HELD_GAINS else raw, name)[-1]
+        assert torch.allclose(got[1], want)
+
+
+def test_chains_run_as_generated_step_under_the_generators_gains():
+    data = synthetic_data()
+    env = envelope(data)
+    model = FCRBM(tiny_model_config(data), torch.Generator().manual_seed(0))
+    chains, rng = chains_for(data, count=4)
+    # Bounds from one descriptor alone make every chain's gains that descriptor's: run as
+    # generated, the chains step as if they all had it.
+    z0 = chains.z[:1].clone()
+    start = (chains.window.clone(), chains.z.clone(), chains.age.clone())
+    state = rng.get_state()
+    bounded = FreeChains(*(t.clone() for t in start), bounds=GainBounds.of(model, z0))
+    _, parts = bounded.penalty(model, env, 3, 300, data.table,
+                               lambda n: data.sample_windows(n, rng), rng, as_generated=True)
+    rng.set_state(state)
+    as_z0 = FreeChains(start[0].clone(), z0.repeat(4, 1), start[2].clone())
+    _, parts_z0 = as_z0.penalty(model, env, 3, 300, data.table,
+                                lambda n: data.sample_windows(n, rng), rng)
+    assert torch.allclose(bounded.window, as_z0.window, atol=1e-5)
+    assert parts == pytest.approx(parts_z0, abs=1e-5)
+    rng.set_state(state)
+    raw = FreeChains(*(t.clone() for t in start))
+    raw.penalty(model, env, 3, 300, data.table, lambda n: data.sample_windows(n, rng), rng)
+    assert not torch.allclose(raw.window, bounded.window, atol=1e-3)
+
+
+def test_training_with_chains_as_generated_keeps_their_bounds_and_resumes_exactly(tmp_path):
+    config = TrainConfig(epochs=2, batch_size=50, learning_rate=1e-2, seed=2, free_weight=0.5,
+                         free_chains=4, free_steps=2, free_life=15, free_as_generated=True)
+    straight, saved, resumed, _ = stopped_and_resumed(tmp_path, config, at=(1, 1))
+    assert "chains.bounds.lo.gW" in saved.train_tensors
+    assert same_weights(resumed, straight)
+    raw = train_tiny(tmp_path / "raw.safetensors", epochs=2, seed=2, free_weight=0.5,
+                     free_chains=4, free_steps=2, free_life=15)
+    assert not same_weights(raw, straight)
+    assert straight.record["config"]["free_as_generated"] is True
+    with pytest.raises(ValueError, match="free_as_generated"):
+        TrainConfig(free_as_generated=1)

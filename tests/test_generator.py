@@ -271,7 +271,7 @@ def test_a_descriptor_beyond_the_training_labels_is_held_at_the_trained_range(ck
 
 
 def test_beyond_the_labels_affect_the_coupling_stays_at_the_labels_and_the_past_extrapolates(ckpt):
-    from walknet.generator import HELD_GAINS
+    from walknet.fcrbm import HELD_GAINS
 
     at_labels = Descriptor(valence=3.0, arousal=1.0, direction=1.0)   # BEYOND held to 1-3
     held = BatchGenerator(ckpt, 1, rng=3)                              # hold_coupling: default

@@ -159,12 +159,14 @@ class FCRBM(nn.Module):
         return c.a_hat + ((h @ self.Wh) * c.gW) @ self.Wv.T
 
     def sampled_step(self, past: torch.Tensor, z: torch.Tensor, generator: torch.Generator,
-                     straight_through: bool = False) -> torch.Tensor:
+                     straight_through: bool = False, gains: Gains | None = None) -> torch.Tensor:
         """The generator's default step for training-side rollouts: past (B, N, D), z (B, K) ->
         the next frame (B, D) after one Gibbs iteration with sampled hidden units and a mean-field
         pass (``GeneratorConfig(n_gibbs=1)``; the generator itself runs a cached, faster form).
-        ``straight_through``: the sample forward, the probabilities' gradient backward."""
-        c = self.conditioning(past, z)
+        ``straight_through``: the sample forward, the probabilities' gradient backward.
+        ``gains``: z's gains as given (:func:`generation_gains`) instead of ``self.gains(z)``."""
+        c = self.condition(past.reshape(past.shape[0], -1),
+                           self.gains(z) if gains is None else gains)
         ph = torch.sigmoid(self.hidden_input(past[:, -1], c))
         h = (torch.rand(ph.shape, generator=generator) < ph).to(ph.dtype)
         if straight_through:
@@ -294,6 +296,36 @@ class GainBounds(NamedTuple):
     def from_tensors(cls, tensors: dict[str, torch.Tensor]) -> "GainBounds":
         return cls(*(Gains(*(tensors[f"{side}.{name}"] for name in Gains._fields))
                      for side in ("lo", "hi")))
+
+
+# The gains generation_gains takes at the labels' affect when asked to hold the coupling: the
+# visible-hidden factor gains and the static biases (GeneratorConfig.hold_coupling).
+HELD_GAINS = ("gW", "a_z", "b_z")
+
+
+def generation_gains(model: "FCRBM", z: torch.Tensor, bounds: GainBounds | None = None,
+                     hold: tuple[list[int], float, float] | None = None
+                     ) -> tuple[Gains, torch.Tensor, bool]:
+    """The context gains a generator runs under for z (B, K): ``model.gains(z)``, each held
+    within ``bounds`` (None: not), and with ``hold`` = (columns, lo, hi) the ``HELD_GAINS``
+    taken at z with those columns (valence and arousal) clamped to [lo, hi], bounded likewise.
+    Returns (gains, (B,) how many entries the bounds moved per row, whether the hold changed
+    any row). Differentiable where nothing is held (a training penalty runs it too)."""
+    gains = model.gains(z)
+    moved = torch.zeros(z.shape[0], dtype=torch.long)
+    if bounds is not None:
+        gains, moved = bounds.apply(gains)
+    if hold is None:
+        return gains, moved, False
+    columns, lo, hi = hold
+    zh = z.clone()
+    zh[:, columns] = zh[:, columns].clamp(lo, hi)
+    if not bool((zh != z).any()):
+        return gains, moved, False
+    at_labels = model.gains(zh)
+    if bounds is not None:
+        at_labels, _ = bounds.apply(at_labels)
+    return gains._replace(**{g: getattr(at_labels, g) for g in HELD_GAINS}), moved, True
 
 
 def check_parameters(config: FCRBMConfig, tensors: dict[str, torch.Tensor]) -> None:

@@ -35,6 +35,7 @@ import torch.nn.functional as F_nn
 
 from walknet.descriptor import Descriptor, LabelTable
 from walknet.evaluation import window_liveliness
+from walknet.fcrbm import GainBounds, generation_gains
 
 # How often request_box_descriptors puts a coordinate at an end of its range (and a mix at a pure
 # signature or function).
@@ -123,8 +124,12 @@ class FreeChains:
     method); all randomness comes from the trainer's generator, so a resumed run repeats it.
     """
 
-    def __init__(self, window: torch.Tensor, z: torch.Tensor, age: torch.Tensor):
+    def __init__(self, window: torch.Tensor, z: torch.Tensor, age: torch.Tensor,
+                 bounds: GainBounds | None = None):
         self.window, self.z, self.age = window, z, age
+        # The gain bounds the chains run under when they run as the generator does
+        # (TrainConfig.free_as_generated), taken at each epoch's start; None: unbounded.
+        self.bounds = bounds
 
     @classmethod
     def start(cls, count: int, life: int, table: LabelTable, sample_window,
@@ -136,11 +141,17 @@ class FreeChains:
         return cls(window, z, age)
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        return {"chains.window": self.window, "chains.z": self.z, "chains.age": self.age}
+        out = {"chains.window": self.window, "chains.z": self.z, "chains.age": self.age}
+        if self.bounds is not None:
+            out.update({f"chains.bounds.{k}": v for k, v in self.bounds.tensors().items()})
+        return out
 
     @classmethod
     def from_tensors(cls, t: dict[str, torch.Tensor]) -> "FreeChains":
-        return cls(t["chains.window"].clone(), t["chains.z"].clone(), t["chains.age"].clone())
+        b = {k[len("chains.bounds."):]: v.clone() for k, v in t.items()
+             if k.startswith("chains.bounds.")}
+        return cls(t["chains.window"].clone(), t["chains.z"].clone(), t["chains.age"].clone(),
+                   GainBounds.from_tensors(b) if b else None)
 
     def _restart(self, which: torch.Tensor, table: LabelTable, sample_window, rng) -> None:
         rows = torch.nonzero(which).flatten()
@@ -152,17 +163,23 @@ class FreeChains:
         self.age[rows] = 0
 
     def penalty(self, model, envelope: Envelope, steps: int, life: int, table: LabelTable,
-                sample_window, rng: torch.Generator) -> tuple[torch.Tensor, dict]:
+                sample_window, rng: torch.Generator, hold: tuple | None = None,
+                as_generated: bool = False) -> tuple[torch.Tensor, dict]:
         """Advance every chain ``steps`` frames and return the differentiable penalty (range
-        term + stillness term, each a mean over chains) and its parts as floats."""
+        term + stillness term, each a mean over chains) and its parts as floats.
+        ``as_generated``: the chains step under the gains the generator would give their
+        descriptors (:func:`walknet.fcrbm.generation_gains`: held within :attr:`bounds`, and
+        with ``hold`` = (columns, lo, hi) the coupling held at the labels' affect), not the
+        model's raw ones."""
         with torch.no_grad():
             gone = ~torch.isfinite(self.window).all(-1).all(-1) | (
                 self.window.abs().amax((1, 2)) > _RUNAWAY)
             self._restart((self.age >= life) | gone, table, sample_window, rng)
         window = self.window
         frames = []
+        gains = generation_gains(model, self.z, self.bounds, hold)[0] if as_generated else None
         for _ in range(steps):
-            x = model.sampled_step(window, self.z, rng, straight_through=True)
+            x = model.sampled_step(window, self.z, rng, straight_through=True, gains=gains)
             frames.append(x)
             window = torch.cat([window[:, 1:], x[:, None]], dim=1)
         X = torch.stack(frames, dim=1)                                   # (C, T, D)

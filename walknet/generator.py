@@ -39,16 +39,12 @@ from walknet.bvh import Motion, Pose
 from walknet.checkpoint import Checkpoint, CheckpointMismatch, check_skeleton
 from walknet.descriptor import LABEL_AFFECT_RANGE, Descriptor
 from walknet.evaluation import window_liveliness
+from walknet.fcrbm import generation_gains
 from walknet.features import (BatchPoseDecoder, PoseDecoder, RootState, motion_to_raw,
                               raw_to_motion)
 from walknet.footlock import FootLock, FootLockConfig, foot_point_joints, planted_heights
 
 log = logging.getLogger(__name__)
-
-
-# The gains GeneratorConfig.hold_coupling takes at the labels' valence and arousal: the
-# visible-hidden factor gains and the static biases (walknet.fcrbm.Gains).
-HELD_GAINS = ("gW", "a_z", "b_z")
 
 
 @dataclass
@@ -106,7 +102,7 @@ class GeneratorConfig:
                    the collapsed one (held gains are not linear in z): about twice the time per
                    frame.
     hold_coupling: beyond the labels' valence and arousal (1-3, ``LABEL_AFFECT_RANGE``), take
-                   the visible-hidden factor gains and the static biases (``HELD_GAINS``) at the
+                   the visible-hidden factor gains and the static biases (``walknet.fcrbm.HELD_GAINS``) at the
                    descriptor with its valence and arousal held to 1-3; the gains on the past
                    frames still follow it (bounded as above). Inside 1-3 nothing changes. Why:
                    traced on the corners that freeze (the elderly walk at valence 0, arousal 0;
@@ -311,6 +307,8 @@ class BatchGenerator:
             self._basis = _CollapseBasis(model) if n_agents == 1 else None
             self._U = torch.cat([model.Au, model.Bu], dim=1).contiguous()
         self._bounds = ck.gain_bounds if self.config.bound_gains else None
+        self._hold = (([self.table.valence_index, self.table.arousal_index],) + LABEL_AFFECT_RANGE
+                      if self.config.hold_coupling else None)
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
         # The freeze watchdog's columns: body-joint rotations (not the root's), and their scale
         # in radians per normalised unit.
@@ -488,36 +486,15 @@ class BatchGenerator:
         if changed:
             with torch.inference_mode():
                 z = torch.from_numpy(self._z)
-                gains = None
+                gains, moved, held = generation_gains(self._model, z, self._bounds,
+                                                      self._hold)
                 if self._bounds is not None:
-                    gains, moved = self._bounds.apply(self._model.gains(z))
                     self.bounded = moved.numpy().astype(int)
-                held = False
-                if self.config.hold_coupling:
-                    gains, held = self._hold_coupling(z, gains)
                 # Held gains are no longer linear in z: the collapsed form cannot express them.
                 if self._basis is not None and not self.bounded.any() and not held:
                     self._context = _Collapsed(self._basis, z)
                 else:
-                    self._context = _Factored(self._model, self._U,
-                                              self._model.gains(z) if gains is None else gains)
-
-    def _hold_coupling(self, z: torch.Tensor, gains):
-        """(gains, whether any agent's changed): the ``HELD_GAINS`` taken at the descriptor with
-        valence and arousal held to the labels' range, the others ``z``'s (both bounded as
-        configured); see GeneratorConfig.hold_coupling."""
-        lo, hi = LABEL_AFFECT_RANGE
-        zh = z.clone()
-        for i in (self.table.valence_index, self.table.arousal_index):
-            zh[:, i] = zh[:, i].clamp(lo, hi)
-        changed = bool((zh != z).any())
-        if not changed:
-            return gains, False
-        own = self._model.gains(z) if gains is None else gains
-        at_labels = self._model.gains(zh)
-        if self._bounds is not None:
-            at_labels, _ = self._bounds.apply(at_labels)
-        return own._replace(**{g: getattr(at_labels, g) for g in HELD_GAINS}), True
+                    self._context = _Factored(self._model, self._U, gains)
 
     @torch.inference_mode()
     def _predict(self, window: torch.Tensor, frame: int) -> torch.Tensor:

@@ -29,7 +29,7 @@ from tqdm import tqdm
 from walknet.bvh import Skeleton
 from walknet.checkpoint import (Checkpoint, CheckpointError, CheckpointMismatch, check_features,
                                 check_skeleton)
-from walknet.descriptor import Descriptor, LabelTable
+from walknet.descriptor import LABEL_AFFECT_RANGE, Descriptor, LabelTable
 from walknet.fcrbm import FCRBM, FCRBMConfig, GainBounds, PARAMETER_NAMES
 from walknet.features import FeatureSpec
 from walknet.freerun import Envelope, FreeChains
@@ -74,6 +74,11 @@ class TrainConfig:
     restarting from a recorded window after ``free_life`` frames, and are penalised for leaving
     the data's feature ranges (widened by ``free_margin`` of each range on both sides, room for
     a descriptor beyond the labels to exaggerate) and for standing still.
+    ``free_as_generated`` runs those chains under the gains the generator gives their
+    descriptors by default (``GeneratorConfig.bound_gains`` and ``hold_coupling``: every gain
+    held within the range the training descriptors give it under the weights at the epoch's
+    start, the coupling held at the labels' affect), so the penalty meets the dynamics a user
+    gets instead of the unbounded ones.
     """
 
     epochs: int = 3000
@@ -95,6 +100,7 @@ class TrainConfig:
     free_steps: int = 6
     free_life: int = 300
     free_margin: float = 0.0
+    free_as_generated: bool = False
     seed: int = 0
     threads: int = 1
 
@@ -130,6 +136,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {v!r}")
+        if not isinstance(self.free_as_generated, bool):
+            raise ValueError(f"TrainConfig.free_as_generated must be True or False, got "
+                             f"{self.free_as_generated!r}")
         if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
             raise ValueError(f"TrainConfig.weight_decay must be >= 0, got {self.weight_decay!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -435,7 +444,8 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
                                 data.spec, config.free_margin)
         free = partial(chains.penalty, envelope=envelope, steps=config.free_steps,
                        life=config.free_life, table=data.table,
-                       sample_window=lambda n: data.sample_windows(n, rng), rng=rng)
+                       sample_window=lambda n: data.sample_windows(n, rng), rng=rng,
+                       hold=(affect,) + LABEL_AFFECT_RANGE, as_generated=config.free_as_generated)
 
     def checkpoint(complete: bool) -> Checkpoint:
         record = _record(data, config, state, n_batches, complete)
@@ -459,6 +469,10 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
                 mom = config.momentum_at(state.epoch)
                 order = epoch_order(config.seed, state.epoch, weights, N)
                 bar.set_description(f"epoch {state.epoch + 1}/{config.epochs}")
+                if free is not None and config.free_as_generated and (
+                        state.batch == 0 or chains.bounds is None):
+                    # A resumed epoch keeps the bounds it started with (saved with the chains).
+                    chains.bounds = GainBounds.of(model, contexts)
                 rollback = _snapshot(params, momenta, rng, state)
                 while state.batch < n_batches:
                     lr = config.learning_rate_at(state.epoch) * state.lr_scale

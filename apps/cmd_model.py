@@ -87,7 +87,8 @@ def register(subparsers) -> None:
     p.add_argument("--free-as-generated", action="store_const", const=True, default=None,
                    help="run those chains under the gains the generator gives their descriptors "
                         "(gains bounded, coupling held, the generator's defaults) instead of the "
-                        "model's raw ones")
+                        "model's raw ones; measured: fewer stable corners, 66 of 80 against 72, "
+                        "so off by default")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this checkpoint's weights (fine-tuning on the same data, "
                         "skeleton, features and labels) instead of random ones")

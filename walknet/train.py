@@ -78,7 +78,9 @@ class TrainConfig:
     descriptors by default (``GeneratorConfig.bound_gains`` and ``hold_coupling``: every gain
     held within the range the training descriptors give it under the weights at the epoch's
     start, the coupling held at the labels' affect), so the penalty meets the dynamics a user
-    gets instead of the unbounded ones.
+    gets instead of the unbounded ones. Measured (five epochs from the shipped file, weight 3):
+    66 of the 80 corners stable for 10 minutes against 72 for the same fine-tuning without it,
+    so off by default (walknet/data/LICENSE-checkpoint.md, "Further fine-tunings").
     """
 
     epochs: int = 3000

@@ -102,8 +102,9 @@ class GeneratorConfig:
                    the collapsed one (held gains are not linear in z): about twice the time per
                    frame.
     hold_coupling: beyond the labels' valence and arousal (1-3, ``LABEL_AFFECT_RANGE``), take
-                   the visible-hidden factor gains and the static biases (``walknet.fcrbm.HELD_GAINS``) at the
-                   descriptor with its valence and arousal held to 1-3; the gains on the past
+                   the visible-hidden factor gains and the static biases
+                   (``walknet.fcrbm.HELD_GAINS``) at the descriptor with its valence and
+                   arousal held to 1-3 (``walknet.fcrbm.generation_gains``); the gains on the past
                    frames still follow it (bounded as above). Inside 1-3 nothing changes. Why:
                    traced on the corners that freeze (the elderly walk at valence 0, arousal 0;
                    the masculine run at valence 4, arousal 0), the extrapolated visible-hidden
@@ -307,8 +308,8 @@ class BatchGenerator:
             self._basis = _CollapseBasis(model) if n_agents == 1 else None
             self._U = torch.cat([model.Au, model.Bu], dim=1).contiguous()
         self._bounds = ck.gain_bounds if self.config.bound_gains else None
-        self._hold = (([self.table.valence_index, self.table.arousal_index],) + LABEL_AFFECT_RANGE
-                      if self.config.hold_coupling else None)
+        affect = [self.table.valence_index, self.table.arousal_index]
+        self._hold = (affect, *LABEL_AFFECT_RANGE) if self.config.hold_coupling else None
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
         # The freeze watchdog's columns: body-joint rotations (not the root's), and their scale
         # in radians per normalised unit.

@@ -447,7 +447,7 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
         free = partial(chains.penalty, envelope=envelope, steps=config.free_steps,
                        life=config.free_life, table=data.table,
                        sample_window=lambda n: data.sample_windows(n, rng), rng=rng,
-                       hold=(affect,) + LABEL_AFFECT_RANGE, as_generated=config.free_as_generated)
+                       hold=(affect, *LABEL_AFFECT_RANGE), as_generated=config.free_as_generated)
 
     def checkpoint(complete: bool) -> Checkpoint:
         record = _record(data, config, state, n_batches, complete)

@@ -193,7 +193,10 @@ class BalanceConfig:
     # swing_contacts_support (282); a touching swing foot counted as standing while the
     # capture-point error exceeds 0.15 m (196); the reference's clock run faster or slower with the
     # error along its direction of travel, its velocities scaled to match (time warping: 179 at 0.3
-    # s^-1 per m/s of error, 206 at 1).
+    # s^-1 per m/s of error, 206 at 1). Over all 617 walking takes (December 23,
+    # all_walks_balance.txt): 1.0 left 610 without a fall against 613, although on the turning
+    # take that falls first (walk-turn-left youthful_002) every step at 1.2 overshoots, the
+    # capture point's sideways error at each stance's start going 3, -14, +21, -31 cm.
     step_gain: float = 1.2
     # step_drift > 0 lands the foot further still, to steer the walker back onto the path; with
     # follow_stance the path follows the walker, and 0 measured better than the 0.221594 tuned

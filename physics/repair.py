@@ -138,7 +138,9 @@ class RepairConfig:
     # capture-point error lower in 13 of 26, p = 0.31, 158 falls; the rest only: 10 of 26, 208
     # falls). Smoothing only the reference's derived accelerations instead (1.5 and 3 frames) left
     # the generated walks' falls at 180 and 185, and smoothing the stance anchoring's offsets
-    # (physics/anchor.py; 2 and 4 frames) at 192 and 208.
+    # (physics/anchor.py; 2 and 4 frames) at 192 and 208. Re-measured December 23 on the current
+    # controller (generated_balance_smoothed.txt): 2 frames 112 falls against 122, 11 of 26 walks
+    # without one against 8, the capture point nearer in 17 of 26 (p = 0.11).
     pose_smoothing_s: float = 0.0
 
     def __post_init__(self):

@@ -310,7 +310,8 @@ def generation_gains(model: "FCRBM", z: torch.Tensor, bounds: GainBounds | None 
     within ``bounds`` (None: not), and with ``hold`` = (columns, lo, hi) the ``HELD_GAINS``
     taken at z with those columns (valence and arousal) clamped to [lo, hi], bounded likewise.
     Returns (gains, (B,) how many entries the bounds moved per row, whether the hold changed
-    any row). Differentiable where nothing is held (a training penalty runs it too)."""
+    any row). Differentiable in the weights (a training penalty runs it too), except through
+    the entries the bounds hold, whose gradient is zero."""
     gains = model.gains(z)
     moved = torch.zeros(z.shape[0], dtype=torch.long)
     if bounds is not None:

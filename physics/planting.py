@@ -33,6 +33,14 @@ def _turned(rotvecs: np.ndarray, vectors: np.ndarray) -> np.ndarray:
         vectors.shape)
 
 
+def keep_only(cache: dict, keys) -> None:
+    """Drop from ``cache`` every entry whose key is not among ``keys`` (a stream window's frames,
+    as bytes): what a window no longer holds is not asked for again."""
+    keep = set(keys)
+    for key in [k for k in cache if k not in keep]:
+        del cache[key]
+
+
 class StreamPlanting:
     """The planted frames of a stream's windows, frame by frame.
 
@@ -50,17 +58,16 @@ class StreamPlanting:
     def __len__(self) -> int:
         return len(self._frozen)
 
-    def plant(self, raw, pushed: np.ndarray, now: int) -> np.ndarray:
+    def plant(self, raw, keys: list[bytes], now: int) -> np.ndarray:
         """(T, nq) the window planted.
 
         raw: the window's :class:`~physics.reference.MotionReference` without planting (its
-        floor lift applied), whose kinematics give the corrections; pushed: (T, nq) the frames
-        as the stream pushed them (they name the frames across windows); now: the index of the
-        present frame (the one the figure is at), which is kept as planted from here on, with
-        any before it that had no planted version yet (the window's start after a jump).
+        floor lift applied), whose kinematics give the corrections; keys: the bytes of its T
+        frames as the stream pushed them (they name the frames across windows); now: the index
+        of the present frame (the one the figure is at), which is kept as planted from here on,
+        with any before it that had no planted version yet (the window's start after a jump).
         """
         repair, fps = self.repair, raw.fps
-        keys = [q.tobytes() for q in pushed]
         T, F = len(keys), len(raw.feet)
         q = raw.qpos.copy()
         values = np.zeros((T, F))
@@ -98,7 +105,5 @@ class StreamPlanting:
                                data=raw._data)
         for i in new[new <= now]:
             self._frozen[keys[i]] = (q[i].copy(), values[i].copy())
-        window = set(keys)
-        for key in [k for k in self._frozen if k not in window]:
-            del self._frozen[key]
+        keep_only(self._frozen, keys)
         return q

@@ -20,7 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from physics.centroidal import SupportCheck, cop_shift, lipm_cop, sole_support, support_check
-from physics.planting import StreamPlanting
+from physics.planting import StreamPlanting, keep_only
 from physics.repair import (RepairConfig, clearance, floor_lift, foot_lock_offsets,
                             flatten_rotations, leg_dofs, lock_feet, plant_offsets, sole_boxes,
                             sole_face_corners, subtree_geoms, toe_bodies)
@@ -535,13 +535,12 @@ class StreamReference:
         self._raw = ref = MotionReference(self.model, frames, self.fps, self.feet,
                                           self._window_repair, pose_cache=self._poses,
                                           like=self._raw)
+        keys = [q.tobytes() for q in frames]
         if self._planting is not None:
-            planted = self._planting.plant(ref, frames, now)
+            planted = self._planting.plant(ref, keys, now)
             ref = MotionReference(self.model, planted, self.fps, self.feet, self._window_repair,
                                   pose_cache=self._planted_poses, like=ref, lift=False)
-            keep = {q.tobytes() for q in planted}
-            for key in [k for k in self._planted_poses if k not in keep]:
-                del self._planted_poses[key]
+            keep_only(self._planted_poses, [q.tobytes() for q in planted])
         self._ref = ref
         # Each frame's landing times as predicted when it was the newest, so that they do not
         # change under the controller (a frame's planting is judged once, causally); a landing
@@ -557,9 +556,7 @@ class StreamReference:
         self._to_plant = self._to_plant[-len(self._frames):]
         ref.set_time_to_plant(np.concatenate([np.array(self._to_plant),
                                               ref.time_to_plant[now + 1:]]))
-        keep = {q.tobytes() for q in frames}
-        for key in [k for k in self._poses if k not in keep]:
-            del self._poses[key]
+        keep_only(self._poses, keys)
 
     def at(self, time_s: float) -> ReferenceState:
         if self._ref is None:

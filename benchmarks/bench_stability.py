@@ -2,7 +2,7 @@
 80 random descriptors of the whole request box.
 
     python benchmarks/bench_stability.py CKPT [CKPT ...] [--minutes 1] [--data DIR] [--random 80]
-        [--unbounded-gains] [--extrapolate-coupling] [--watchdog]
+        [--unbounded-gains] [--extrapolate-coupling] [--watchdog] [--rng 0,1]
 
 For each checkpoint, ``walknet.evaluation.check_stability`` (the check ``walknet eval`` runs, with
 its thresholds) over two descriptor sets: the corners (direction +-1, valence and arousal 0 and 4,
@@ -14,11 +14,13 @@ most 1% of its frames leave the data's range by more than 10% of it. The generat
 its default settings (gains bounded, the coupling gains held to the labels' affect range), or
 with ``--unbounded-gains`` / ``--extrapolate-coupling``; the check always runs without the freeze
 watchdog (``GeneratorConfig.freeze_s``). ``--watchdog`` then runs each set again as a user gets
-it, the watchdog on, and counts the frozen figures it re-seeds, per descriptor.
+it, the watchdog on, and counts the frozen figures it re-seeds, per descriptor. ``--rng`` runs
+each set once per generator seed (the check's own is 0) and names the descriptors that fail.
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import os
 from dataclasses import replace
@@ -41,14 +43,15 @@ RANDOM_SEED = 12345
 
 
 def measure(ck: Checkpoint, ranges: DataRanges, descriptors, minutes: float,
-            config: GeneratorConfig) -> dict:
+            config: GeneratorConfig, rng: int = 0) -> dict:
     check = check_stability(ck, ranges, StabilityConfig(minutes=minutes), corners=descriptors,
-                            generator_config=config)
+                            generator_config=config, rng=rng)
     rows = check.values["corners"]
     return {"stable": sum(r["passed"] for r in rows), "n": len(rows),
             "reseeds": sum(r["reseeds"] for r in rows),
             "frozen": sum(r["frozen_fraction"] > 0.01 for r in rows),
-            "out": sum(r["out_of_range_fraction"] > 0.01 for r in rows)}
+            "out": sum(r["out_of_range_fraction"] > 0.01 for r in rows),
+            "failed": [corner_name(d) for d, r in zip(descriptors, rows) if not r["passed"]]}
 
 
 def watchdog_reseeds(ck: Checkpoint, descriptors, minutes: float,
@@ -82,10 +85,17 @@ def main() -> None:
                    help="GeneratorConfig(bound_gains=False) instead of the default")
     p.add_argument("--extrapolate-coupling", action="store_true",
                    help="GeneratorConfig(hold_coupling=False) instead of the default")
+    p.add_argument("--rng", default="0",
+                   help="generator seeds, comma-separated: each set runs once per seed (the check "
+                        "itself uses 0), so a corner that fails at one seed only shows")
     p.add_argument("--watchdog", action="store_true",
                    help="also count the re-seeds of the freeze watchdog (GeneratorConfig.freeze_s), "
                         "which the check itself runs without")
     args = p.parse_args()
+    try:
+        seeds = [int(s) for s in args.rng.split(",")]
+    except ValueError:
+        p.error(f"--rng takes comma-separated integers, got {args.rng!r}")
     torch.set_num_threads(1)
     # Re-seed warnings would flood the output; the table counts them.
     logging.getLogger("walknet.generator").setLevel(logging.ERROR)
@@ -98,7 +108,8 @@ def main() -> None:
           f"corners, and {args.random} random descriptors of the request box (seed {RANDOM_SEED}); "
           f"gains {'bounded' if config.bound_gains else 'unbounded'}, coupling "
           f"{'held to the labels' if config.hold_coupling else 'extrapolated'}")
-    print(f"{'checkpoint':<44}{'set':<8}{'stable':>8}{'reseeds':>9}{'frozen':>8}{'out':>6}")
+    print(f"{'checkpoint':<44}{'set':<8}{'rng':>4}{'stable':>8}{'reseeds':>9}{'frozen':>8}"
+          f"{'out':>6}")
     ranges = {}
     for path, ck in zip(args.checkpoints, cks):
         key = ck.spec.reference.tobytes() if ck.spec.reference is not None else None
@@ -109,11 +120,12 @@ def main() -> None:
             z = request_box_descriptors(ck.table, args.random,
                                         torch.Generator().manual_seed(RANDOM_SEED))
             sets["random"] = [Descriptor.from_vector(r, ck.table) for r in z]
-        for name, descriptors in sets.items():
-            m = measure(ck, ranges[key], descriptors, args.minutes, config)
-            print(f"{str(path)[-44:]:<44}{name:<8}{m['stable']:>5}/{m['n']:<2}{m['reseeds']:>9}"
-                  f"{m['frozen']:>8}{m['out']:>6}", flush=True)
-            if args.watchdog:
+        for (name, descriptors), rng in itertools.product(sets.items(), seeds):
+            m = measure(ck, ranges[key], descriptors, args.minutes, config, rng)
+            print(f"{str(path)[-44:]:<44}{name:<8}{rng:>4}{m['stable']:>5}/{m['n']:<2}"
+                  f"{m['reseeds']:>9}{m['frozen']:>8}{m['out']:>6}"
+                  + "".join(f"\n    {n}" for n in m["failed"]), flush=True)
+            if args.watchdog and rng == seeds[0]:
                 total, freezes, hit = watchdog_reseeds(ck, descriptors, args.minutes, config)
                 print(f"    with the freeze watchdog: {total} re-seeds ({freezes} frozen figures) "
                       f"at {len(hit)} of {len(descriptors)}"

@@ -105,7 +105,8 @@ def register(subparsers) -> None:
     p.add_argument("--slim", action="store_true",
                    help="also write CKPT without the optimiser state when done (smaller, for "
                         "shipping; cannot be resumed)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar; a log line per finished epoch instead")
     p.set_defaults(func=run_train)
 
     g = subparsers.add_parser(

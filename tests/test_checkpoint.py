@@ -227,6 +227,22 @@ def test_interrupted_training_resumes_to_the_same_weights(tmp_path):
     assert same_weights(longer, four)
 
 
+def test_training_without_a_bar_logs_every_epoch(tmp_path, caplog):
+    """With progress off (a CI log, a background run) each finished epoch says how it went."""
+    import logging
+    import re
+
+    caplog.set_level(logging.INFO, logger="walknet.train")
+    out = tmp_path / "quiet.safetensors"
+    ck = train_tiny(out, epochs=3)
+    lines = [r.getMessage() for r in caplog.records
+             if r.name == "walknet.train" and r.getMessage().startswith("epoch ")]
+    assert [line.split(":")[0] for line in lines] == ["epoch 1/3", "epoch 2/3", "epoch 3/3"]
+    logged = [float(re.search(r"reconstruction error ([0-9.]+)", line).group(1)) for line in lines]
+    assert logged == pytest.approx(ck.record["recon_error_per_epoch"], abs=1e-4)
+    assert all(str(out) in line for line in lines)
+
+
 def test_resuming_on_other_data_names_both_fingerprints(trained, tmp_path):
     path, _ = trained
     other = Corpus.from_motions([make_walk(seconds=3.0, seed=9, speed=1.4)],

@@ -506,13 +506,20 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
                     if interrupt.requested:
                         raise KeyboardInterrupt
                 state.history.append(state.err_sum / n_batches)
-                if state.free_sums:
-                    state.free_history.append({k: x / n_batches
-                                               for k, x in state.free_sums.items()})
+                epoch_free = {k: x / n_batches for k, x in state.free_sums.items()}
+                if epoch_free:
+                    state.free_history.append(epoch_free)
                 state.epoch, state.batch, state.err_sum = state.epoch + 1, 0, 0.0
                 state.free_sums = {}
                 state.wall_time_s = time.perf_counter() - start
                 checkpoint(state.epoch >= config.epochs).save(out)
+                if not progress:
+                    # Without the bar (CI logs, nohup runs) this line is the only sign of life
+                    # in an hour-long training.
+                    log.info("epoch %d/%d: reconstruction error %.4f%s, %.0f s; saved %s",
+                             state.epoch, config.epochs, state.history[-1],
+                             "".join(f", free {k} {x:.3f}" for k, x in epoch_free.items()),
+                             state.wall_time_s, out)
     except KeyboardInterrupt:
         if mid_update:
             log.warning("stopped in the middle of an update: %s keeps the state saved at the end "

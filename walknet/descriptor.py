@@ -86,6 +86,12 @@ class LabelTable:
     def arousal_index(self) -> int:
         return self.size - 3
 
+    def label_affect_hold(self) -> tuple[list[int], float, float]:
+        """(columns, lo, hi): the valence and arousal columns and the labels' range
+        (``LABEL_AFFECT_RANGE``), the ``hold`` that ``walknet.fcrbm.generation_gains`` takes to
+        keep the coupling at the labels' affect."""
+        return [self.valence_index, self.arousal_index], *LABEL_AFFECT_RANGE
+
     @property
     def direction_slice(self) -> slice:
         """The (R, L) pair."""

@@ -144,9 +144,12 @@ class FCRBM(nn.Module):
         b_hat = gains.b_z + ((past @ self.Bu) * gains.gB) @ self.Bh.T
         return Conditioning(a_hat, b_hat, gains.gW)
 
-    def conditioning(self, past: torch.Tensor, z: torch.Tensor) -> Conditioning:
-        """past (B, N, D) or (B, N*D), z (B, K) -> Conditioning."""
-        return self.condition(past.reshape(past.shape[0], -1), self.gains(z))
+    def conditioning(self, past: torch.Tensor, z: torch.Tensor,
+                     gains: Gains | None = None) -> Conditioning:
+        """past (B, N, D) or (B, N*D), z (B, K) -> Conditioning; ``gains``: z's gains as given
+        (:func:`generation_gains`) instead of ``self.gains(z)``."""
+        return self.condition(past.reshape(past.shape[0], -1),
+                              self.gains(z) if gains is None else gains)
 
     # --- conditionals -------------------------------------------------------------------------
 
@@ -164,9 +167,8 @@ class FCRBM(nn.Module):
         the next frame (B, D) after one Gibbs iteration with sampled hidden units and a mean-field
         pass (``GeneratorConfig(n_gibbs=1)``; the generator itself runs a cached, faster form).
         ``straight_through``: the sample forward, the probabilities' gradient backward.
-        ``gains``: z's gains as given (:func:`generation_gains`) instead of ``self.gains(z)``."""
-        c = self.condition(past.reshape(past.shape[0], -1),
-                           self.gains(z) if gains is None else gains)
+        ``gains``: as :meth:`conditioning`'s."""
+        c = self.conditioning(past, z, gains)
         ph = torch.sigmoid(self.hidden_input(past[:, -1], c))
         h = (torch.rand(ph.shape, generator=generator) < ph).to(ph.dtype)
         if straight_through:

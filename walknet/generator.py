@@ -37,7 +37,7 @@ import torch
 
 from walknet.bvh import Motion, Pose
 from walknet.checkpoint import Checkpoint, CheckpointMismatch, check_skeleton
-from walknet.descriptor import LABEL_AFFECT_RANGE, Descriptor
+from walknet.descriptor import Descriptor
 from walknet.evaluation import window_liveliness
 from walknet.fcrbm import generation_gains
 from walknet.features import (BatchPoseDecoder, PoseDecoder, RootState, motion_to_raw,
@@ -308,8 +308,7 @@ class BatchGenerator:
             self._basis = _CollapseBasis(model) if n_agents == 1 else None
             self._U = torch.cat([model.Au, model.Bu], dim=1).contiguous()
         self._bounds = ck.gain_bounds if self.config.bound_gains else None
-        affect = [self.table.valence_index, self.table.arousal_index]
-        self._hold = (affect, *LABEL_AFFECT_RANGE) if self.config.hold_coupling else None
+        self._hold = self.table.label_affect_hold() if self.config.hold_coupling else None
         self._neutral = torch.from_numpy(ck.neutral_window.astype(np.float32))
         # The freeze watchdog's columns: body-joint rotations (not the root's), and their scale
         # in radians per normalised unit.

@@ -29,7 +29,7 @@ from tqdm import tqdm
 from walknet.bvh import Skeleton
 from walknet.checkpoint import (Checkpoint, CheckpointError, CheckpointMismatch, check_features,
                                 check_skeleton)
-from walknet.descriptor import LABEL_AFFECT_RANGE, Descriptor, LabelTable
+from walknet.descriptor import Descriptor, LabelTable
 from walknet.fcrbm import FCRBM, FCRBMConfig, GainBounds, PARAMETER_NAMES
 from walknet.features import FeatureSpec
 from walknet.freerun import Envelope, FreeChains
@@ -447,7 +447,8 @@ def _run(model: FCRBM, momenta, rng, state: _State, data: TrainingData, out: Pat
         free = partial(chains.penalty, envelope=envelope, steps=config.free_steps,
                        life=config.free_life, table=data.table,
                        sample_window=lambda n: data.sample_windows(n, rng), rng=rng,
-                       hold=(affect, *LABEL_AFFECT_RANGE), as_generated=config.free_as_generated)
+                       hold=data.table.label_affect_hold(),
+                       as_generated=config.free_as_generated)
 
     def checkpoint(complete: bool) -> Checkpoint:
         record = _record(data, config, state, n_batches, complete)

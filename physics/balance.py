@@ -198,6 +198,15 @@ class BalanceConfig:
     # take that falls first (walk-turn-left youthful_002) every step at 1.2 overshoots, the
     # capture point's sideways error at each stance's start going 3, -14, +21, -31 cm.
     step_gain: float = 1.2
+    # The gain of the step's sideways part alone (across the reference root's heading; nan:
+    # step_gain's). Tried because the turning take traced above sways wider step by step (the
+    # simulated feet 55-65 cm further apart than the reference's, the stance following jumping
+    # by that much at each stance change), and on the linear pendulum a sideways gain of 1.0
+    # would cancel the error in one step. Over all 617 walking takes (December 24,
+    # all_walks_balance.txt): 0.9, 1.0, 1.4 and 1.6 left 560, 603, 602 and 515 without a fall
+    # against 613 at step_gain's 1.2, so the sideways gain has a sharp optimum at 1.2 and the
+    # four takes that fall there fall for another reason (a swing foot that never lands).
+    step_gain_lateral: float = math.nan
     # step_drift > 0 lands the foot further still, to steer the walker back onto the path; with
     # follow_stance the path follows the walker, and 0 measured better than the 0.221594 tuned
     # before it (measured with foot_kp 100): on the 22 recorded walks from nine start frames
@@ -518,7 +527,8 @@ def pd_acceleration(qerr: np.ndarray, verr: np.ndarray, a_ref: np.ndarray, kp, k
 
 
 def step_offset(com_err, com_vel_err, stance_err, omega: float, t_land: float,
-                gain: float = 1.0, drift: float = 0.0, limit: float = 0.3) -> np.ndarray:
+                gain: float = 1.0, drift: float = 0.0, limit: float = 0.3,
+                lateral=None, lateral_gain: float | None = None) -> np.ndarray:
     """(3,) floor-plane offset of a swing foot's landing point from the reference's.
 
     Capture-point stepping on the linear inverted pendulum: the divergent component of motion
@@ -527,12 +537,18 @@ def step_offset(com_err, com_vel_err, stance_err, omega: float, t_land: float,
     ``e_T = stance_err + (e - stance_err) exp(omega t_land)`` by touchdown; landing ``e_T`` off
     the reference's landing point keeps the error from growing (``gain`` scales the
     exponential part), landing ``(1 + drift) e_T`` off makes it shrink step by step, so the
-    walker comes back onto the reference's path. All vectors (3,) in metres (m/s for
-    ``com_vel_err``), vertical component ignored; the offset is clipped to ``limit`` metres.
+    walker comes back onto the reference's path. With ``lateral`` (a (3,) horizontal unit
+    vector, the walker's sideways axis) and ``lateral_gain``, the exponential part's component
+    along that axis is scaled by ``lateral_gain`` instead of ``gain``. All vectors (3,) in metres
+    (m/s for ``com_vel_err``), vertical component ignored; the offset is clipped to ``limit``.
     """
     e = np.asarray(com_err, float) + np.asarray(com_vel_err, float) / omega
     s = np.asarray(stance_err, float)
-    off = (1.0 + drift) * (s + gain * (e - s) * math.exp(omega * max(t_land, 0.0)))
+    grow = (e - s) * math.exp(omega * max(t_land, 0.0))
+    step = gain * grow
+    if lateral is not None and lateral_gain is not None:
+        step += (lateral_gain - gain) * float(np.dot(grow, lateral)) * np.asarray(lateral, float)
+    off = (1.0 + drift) * (s + step)
     off[2] = 0.0
     n = math.hypot(off[0], off[1])
     return off * (limit / n) if n > limit else off
@@ -649,7 +665,29 @@ class BalanceController:
         w[toe_dofs] = cfg.w_toe
         self._kp, self._kd, self._sqrt_w = kp, kd, np.sqrt(w)
         self._leg_dofs = leg_dofs(model, self.feet)
+        self._lateral_gain = (None if math.isnan(cfg.step_gain_lateral)
+                              else float(cfg.step_gain_lateral))
+        self._lateral_local = self._rest_lateral_axis()
         self.reset()
+
+    def _rest_lateral_axis(self) -> np.ndarray:
+        """(3,) the root body's sideways axis in its own frame: from one foot to the other in
+        the model's rest pose (its sign does not matter, the step gain acts along it)."""
+        d = mujoco.MjData(self.model)
+        mujoco.mj_kinematics(self.model, d)
+        if len(self.feet) < 2:
+            return np.array([0.0, 1.0, 0.0])
+        v = d.xpos[self.feet[0]] - d.xpos[self.feet[1]]
+        local = d.xmat[self.root_body].reshape(3, 3).T @ v
+        return local / max(np.linalg.norm(local), 1e-9)
+
+    def _lateral_axis(self, qpos: np.ndarray) -> np.ndarray | None:
+        """(3,) horizontal unit sideways axis of the root at ``qpos``, None when it points up."""
+        out = np.zeros(3)
+        mujoco.mju_rotVecQuat(out, self._lateral_local, qpos[3:7])
+        out[2] = 0.0
+        n = math.hypot(out[0], out[1])
+        return out / n if n > 1e-6 else None
 
     def reset(self) -> None:
         """Forget the plan and the warm start (a new take, a teleport)."""
@@ -858,8 +896,10 @@ class BalanceController:
             if stance[f]:
                 rows.add(cfg.w_foot_stance, J[3:], ang - Jdot[3:] @ v)
                 continue
+            lateral = self._lateral_axis(ref.qpos) if self._lateral_gain is not None else None
             shift = step_offset(com_err, com_vel_err, self._stance_err, omega,
-                                t_land[f], cfg.step_gain, cfg.step_drift, cfg.step_limit)
+                                t_land[f], cfg.step_gain, cfg.step_drift, cfg.step_limit,
+                                lateral, self._lateral_gain)
             self.stats.steps += 1
             # step_offset scales a longer step onto the limit exactly.
             if cfg.step_limit > 0 and math.hypot(shift[0], shift[1]) >= cfg.step_limit * (1 - 1e-9):

@@ -249,6 +249,41 @@ def test_step_offset_grows_with_the_time_to_touchdown_and_is_clipped():
     assert np.linalg.norm(big) == pytest.approx(0.3)
 
 
+def test_a_sideways_step_gain_scales_only_the_step_across_the_heading():
+    z = np.zeros(3)
+    err = np.array([0.02, 0.03, 0.0])               # ahead and to the side of the reference
+    side = np.array([0.0, 1.0, 0.0])
+    same = step_offset(err, z, z, 3.3, 0.2, gain=1.2, limit=1.0)
+    # The gain along the axis equal to the common one changes nothing.
+    np.testing.assert_allclose(step_offset(err, z, z, 3.3, 0.2, gain=1.2, limit=1.0,
+                                           lateral=side, lateral_gain=1.2), same)
+    half = step_offset(err, z, z, 3.3, 0.2, gain=1.2, limit=1.0, lateral=side, lateral_gain=0.6)
+    assert half[0] == pytest.approx(same[0])         # forward part as before
+    assert half[1] == pytest.approx(0.5 * same[1])   # sideways part halved
+    # No axis given: the sideways gain is not applied.
+    np.testing.assert_allclose(step_offset(err, z, z, 3.3, 0.2, gain=1.2, limit=1.0,
+                                           lateral_gain=0.6), same)
+
+
+def test_the_sideways_axis_lies_across_the_walk_and_turns_with_the_root(humanoid_xml):
+    model, feet, qpos, _ = walk_on(humanoid_xml, 2.0)
+    ctl = BalanceController(model, feet, BalanceConfig(step_gain_lateral=1.0))
+    travel = qpos[-1, :2] - qpos[0, :2]
+    travel /= np.linalg.norm(travel)
+    for q in qpos[::10]:
+        axis = ctl._lateral_axis(q)
+        assert axis[2] == 0.0 and np.linalg.norm(axis) == pytest.approx(1.0)
+        # Across the straight walk, not along it (the pelvis turns some 10 degrees each way).
+        assert abs(axis[:2] @ travel) < 0.3
+    # The root turned a quarter turn about the vertical: the axis turns with it.
+    q = qpos[0].copy()
+    turn = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(turn, np.array([0.0, 0.0, 1.0]), np.pi / 2)
+    mujoco.mju_mulQuat(q[3:7], turn, qpos[0, 3:7].copy())
+    a0, a1 = ctl._lateral_axis(qpos[0]), ctl._lateral_axis(q)
+    np.testing.assert_allclose(a1, [-a0[1], a0[0], 0.0], atol=1e-9)
+
+
 def test_capture_point_error_is_position_plus_velocity_over_the_pendulum_frequency():
     z = np.zeros(3)
     np.testing.assert_allclose(capture_point_error(z, z, z, z, 3.3), [0.0, 0.0])

@@ -470,6 +470,29 @@ def summary_line(mode: str, rows: list[dict], pushes: list[bool]) -> str:
     return line
 
 
+def sliding_split(rows: list[dict]) -> str:
+    """How the walks' falls go with their kinematic input's foot sliding (cm/s): the range of
+    input sliding among the walks without a fall and among those that fell, and Spearman's rank
+    correlation of falls with input sliding (a generator whose feet skate gives the physics a
+    reference no foot on the floor can follow)."""
+    from scipy.stats import spearmanr
+
+    kin = np.array([r["slide_kin"] for r in rows], float)
+    falls = np.array([r["falls"] for r in rows], float)
+    ok = np.isfinite(kin)
+    kin, falls = kin[ok], falls[ok]
+    parts = []
+    for what, sel in (("without a fall", falls == 0), ("that fell", falls > 0)):
+        if sel.any():
+            parts.append(f"the {int(sel.sum())} walks {what} {kin[sel].min():.1f}-"
+                         f"{kin[sel].max():.1f} cm/s")
+    line = "; kinematic input's foot sliding: " + ", ".join(parts)
+    if len(kin) > 2 and np.ptp(kin) > 0 and np.ptp(falls) > 0:
+        rho, p = spearmanr(kin, falls)
+        line += f" (falls against it: Spearman rho {rho:.2f}, p {p:.1g})"
+    return line
+
+
 def generated_cases(seconds: float) -> list[tuple[str, list]]:
     """(name, per-frame descriptors) at 30 fps: the descriptor space's corners and one affect
     transition (sad and slow to happy and excited, blended over 1 s half-way), after the default
@@ -572,7 +595,7 @@ def run_generated(seconds: float, stream: bool, rate: dict | None, mode: str = "
           f"reference's by a median {np.nanmedian([r['cp_median_cm'] for r in totals]):.1f} cm"
           f", the centre of mass's feedback held in a median "
           f"{100 * np.nanmedian([r['held'] for r in totals]):.0f}% of solves"
-          + margin_ranking(totals))
+          + sliding_split(totals) + margin_ranking(totals))
 
 
 def main(argv=None) -> int:

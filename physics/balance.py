@@ -292,6 +292,10 @@ class BalanceConfig:
                              f"got {self.com_feedback_limit}")
         if not 0 < self.follow_rate <= 1:
             raise ValueError(f"follow_rate must be in (0, 1], got {self.follow_rate}")
+        g = self.step_gain_lateral
+        if not (math.isnan(g) or (math.isfinite(g) and g >= 0)):
+            raise ValueError(f"step_gain_lateral must be a finite number >= 0 (nan: step_gain's), "
+                             f"got {g}")
 
 
 @dataclass
@@ -673,10 +677,10 @@ class BalanceController:
     def _rest_lateral_axis(self) -> np.ndarray:
         """(3,) the root body's sideways axis in its own frame: from one foot to the other in
         the model's rest pose (its sign does not matter, the step gain acts along it)."""
-        d = mujoco.MjData(self.model)
-        mujoco.mj_kinematics(self.model, d)
         if len(self.feet) < 2:
             return np.array([0.0, 1.0, 0.0])
+        d = mujoco.MjData(self.model)
+        mujoco.mj_kinematics(self.model, d)
         v = d.xpos[self.feet[0]] - d.xpos[self.feet[1]]
         local = d.xmat[self.root_body].reshape(3, 3).T @ v
         return local / max(np.linalg.norm(local), 1e-9)

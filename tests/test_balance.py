@@ -619,6 +619,10 @@ def test_balance_config_refuses_bad_values():
         with pytest.raises(ValueError, match="com_feedback_limit"):
             BalanceConfig(com_feedback_limit=bad)
     assert BalanceConfig(com_feedback_limit=math.inf).com_feedback_limit == math.inf
+    for bad in (-0.5, math.inf):
+        with pytest.raises(ValueError, match="step_gain_lateral"):
+            BalanceConfig(step_gain_lateral=bad)
+    assert math.isnan(BalanceConfig().step_gain_lateral)      # the common gain by default
 
 
 # --------------------------------------------------------------------------------------------

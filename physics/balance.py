@@ -548,10 +548,11 @@ def step_offset(com_err, com_vel_err, stance_err, omega: float, t_land: float,
     """
     e = np.asarray(com_err, float) + np.asarray(com_vel_err, float) / omega
     s = np.asarray(stance_err, float)
-    grow = (e - s) * math.exp(omega * max(t_land, 0.0))
-    step = gain * grow
+    growth = math.exp(omega * max(t_land, 0.0))
+    step = gain * (e - s) * growth
     if lateral is not None and lateral_gain is not None:
-        step += (lateral_gain - gain) * float(np.dot(grow, lateral)) * np.asarray(lateral, float)
+        along = float(np.dot((e - s) * growth, lateral))
+        step += (lateral_gain - gain) * along * np.asarray(lateral, float)
     off = (1.0 + drift) * (s + step)
     off[2] = 0.0
     n = math.hypot(off[0], off[1])

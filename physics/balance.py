@@ -670,9 +670,9 @@ class BalanceController:
         w[toe_dofs] = cfg.w_toe
         self._kp, self._kd, self._sqrt_w = kp, kd, np.sqrt(w)
         self._leg_dofs = leg_dofs(model, self.feet)
-        self._lateral_gain = (None if math.isnan(cfg.step_gain_lateral)
-                              else float(cfg.step_gain_lateral))
-        self._lateral_local = self._rest_lateral_axis()
+        # Only a sideways gain of its own needs the root's sideways axis.
+        self._lateral_local = (None if math.isnan(cfg.step_gain_lateral)
+                               else self._rest_lateral_axis())
         self.reset()
 
     def _rest_lateral_axis(self) -> np.ndarray:
@@ -888,6 +888,7 @@ class BalanceController:
         t_land = (ref.time_to_plant if ref.time_to_plant is not None
                   else np.full(len(self.feet), cfg.time_to_land_s))
         com_err, com_vel_err = com - ref.com, com_vel - ref.com_vel
+        lateral = None if self._lateral_local is None else self._lateral_axis(ref.qpos)
         rerr = np.zeros(3)
         J, Jdot = self._jac, self._jacdot
         for f, b in enumerate(self.feet):
@@ -901,10 +902,9 @@ class BalanceController:
             if stance[f]:
                 rows.add(cfg.w_foot_stance, J[3:], ang - Jdot[3:] @ v)
                 continue
-            lateral = self._lateral_axis(ref.qpos) if self._lateral_gain is not None else None
             shift = step_offset(com_err, com_vel_err, self._stance_err, omega,
                                 t_land[f], cfg.step_gain, cfg.step_drift, cfg.step_limit,
-                                lateral, self._lateral_gain)
+                                lateral, cfg.step_gain_lateral)
             self.stats.steps += 1
             # step_offset scales a longer step onto the limit exactly.
             if cfg.step_limit > 0 and math.hypot(shift[0], shift[1]) >= cfg.step_limit * (1 - 1e-9):
